@@ -1,0 +1,142 @@
+"""Command line: ``cosim run | config | topologies | bench``.
+
+Exit status: 0 on success, 2 on invalid input (one line naming the key or file and what is
+wrong), 1 on anything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+
+from .config import ConfigError, Scenario, parse_override
+
+__all__ = ["main", "load_scenario"]
+
+
+def load_scenario(path: str | None, overrides: Sequence[str] = (), seed: int | None = None
+                  ) -> Scenario:
+    """The scenario from an optional TOML file, ``KEY=VALUE`` overrides and a seed."""
+    sc = Scenario.from_toml(path) if path else Scenario()
+    pairs = dict(parse_override(o) for o in overrides)
+    if seed is not None:
+        pairs["seed"] = seed
+    return sc.with_overrides(pairs) if pairs else sc
+
+
+def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", nargs="?", help="scenario TOML file (default: the paper's "
+                   "Fig. 4 case)")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="override one key, e.g. --set channel.per=0.5 "
+                   "(repeatable)")
+    p.add_argument("--seed", type=int, default=None, help="root seed (same as --set seed=N)")
+
+
+def _cmd_run(args) -> int:
+    from .simulate import run
+
+    sc = load_scenario(args.scenario, args.overrides, args.seed)
+    dump = None
+    if args.dump_miqp:
+        from .control.dump import MIQPDump
+
+        dump = MIQPDump(args.dump_miqp, every=args.dump_every, limit=args.dump_limit)
+    result = run(sc, miqp_dump=dump)
+    out = Path(args.out)
+    written = result.write(out)
+    if not args.quiet:
+        t = result.trace
+        print(f"cosim run: {sc.platoon.n_vehicles} vehicles, {sc.duration_s:g} s, "
+              f"topology {sc.topology.name} (r = {sc.topology.r}), PER {sc.channel.per:g}, "
+              f"latency {sc.channel.latency_s:g} s, controller {sc.controller.name}, "
+              f"seed {sc.seed}")
+        print(result.summary())
+        print(f"wall time {t.wall_time_s:.2f} s, {t.events} SimPy events; wrote "
+              + ", ".join(p.name for p in written) + f" to {out}")
+        if dump is not None:
+            print(f"dumped {dump.count} MIQP instances to {args.dump_miqp}")
+    return 0
+
+
+def _cmd_config(args) -> int:
+    sc = load_scenario(args.scenario, args.overrides, args.seed)
+    sys.stdout.write(sc.to_toml(comments=not args.no_comments))
+    return 0
+
+
+def _cmd_topologies(args) -> int:
+    from .topology import catalogue, describe
+
+    for name, path in catalogue().items():
+        print(f"{name:24s} {describe(path)}")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    return run_bench(args.what, args.extra, out=args.out, quick=args.quick)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cosim", description="CACC platoon network/control "
+                                "co-simulator (SimPy + hybrid stochastic MPC).")
+    p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run one scenario; print a summary and write CSV")
+    _add_scenario_args(r)
+    r.add_argument("--out", default="out", help="output folder (default: ./out)")
+    r.add_argument("--quiet", action="store_true", help="print nothing on success")
+    r.add_argument("--dump-miqp", metavar="DIR", default=None,
+                   help="write a sample of the followers' MIQPs (.npz) to DIR")
+    r.add_argument("--dump-every", type=int, default=10, metavar="K",
+                   help="dump every K-th tick of each follower (default 10)")
+    r.add_argument("--dump-limit", type=int, default=1000, metavar="M",
+                   help="dump at most M instances (default 1000)")
+    r.set_defaults(func=_cmd_run)
+
+    c = sub.add_parser("config", help="print the scenario as TOML with every key's unit, "
+                       "range and meaning")
+    _add_scenario_args(c)
+    c.add_argument("--no-comments", action="store_true", help="values only")
+    c.set_defaults(func=_cmd_config)
+
+    t = sub.add_parser("topologies", help="list the topology catalogue")
+    t.set_defaults(func=_cmd_topologies)
+
+    b = sub.add_parser("bench", help="benchmarks (engine, gp, mpc)")
+    b.add_argument("what", choices=("engine", "gp", "mpc"))
+    b.add_argument("--out", default=None, help="also write the markdown report here")
+    b.add_argument("--quick", action="store_true", help="fewer repetitions")
+    b.add_argument("extra", nargs=argparse.REMAINDER, help="options for the benchmark")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``cosim`` command; returns the exit status."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"cosim: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("cosim: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # anything else is a bug or an environment problem
+        if args.debug:
+            traceback.print_exc()
+        print(f"cosim: error: {type(exc).__name__}: {exc} (rerun with --debug for the "
+              "traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

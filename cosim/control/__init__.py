@@ -1,0 +1,36 @@
+"""Controllers: the interface, the leader's MPC, the followers' controllers (a registry)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
+
+from .base import Belief, Command, Controller, Observation
+
+__all__ = ["Belief", "Command", "Controller", "Observation", "FOLLOWER_CONTROLLERS",
+           "make_follower"]
+
+
+def _linear(scenario, vehicle, in_neighbors):
+    from .linear import make_linear
+
+    return make_linear(scenario, vehicle, in_neighbors)
+
+
+def _smpc(scenario, vehicle, in_neighbors):
+    from .smpc import make_smpc
+
+    return make_smpc(scenario, vehicle, in_neighbors)
+
+
+FOLLOWER_CONTROLLERS: Mapping[str, Callable[..., Controller]] = MappingProxyType({
+    "linear": _linear,
+    "smpc": _smpc,
+})
+"""Follower-controller factories by ``controller.name``:
+``factory(scenario, vehicle, in_neighbors) -> Controller``."""
+
+
+def make_follower(scenario, vehicle: int, in_neighbors: tuple[int, ...]) -> Controller:
+    """The follower controller the scenario names, for ``vehicle``."""
+    return FOLLOWER_CONTROLLERS[scenario.controller.name](scenario, vehicle, in_neighbors)

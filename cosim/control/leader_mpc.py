@@ -1,0 +1,143 @@
+"""The leader's MPC: track the reference speed over the horizon (FORMULATION 5, last paragraph).
+
+One QP per tick over the inputs u(0..N-1) of the forward-Euler model (states condensed out):
+
+    min  sum_{k=1..N} speed_weight (v(k) - v*(t + k t_s))^2 + accel_weight a(k)^2
+         + slack_weight sum_k s(k)^2
+    s.t. u_min <= u(k) <= u_max,  a_min <= a(k) <= a_max,
+         t_s u_min <= u(k) - u(k-1) <= t_s u_max  (u(-1) = the input applied last),
+         -s(k) <= v(k) <= v_max + s(k),  s(k) >= 0.
+
+The speed bounds are soft (a heavily penalised slack) so that the QP is feasible whatever the
+state (the comfort bound can make a hard v >= 0 infeasible near standstill). Solved with PIQP,
+set up once; each tick only updates vectors.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+
+from .base import Command, Observation, euler_rollout
+
+__all__ = ["LeaderMPCParams", "LeaderMPC", "make_leader"]
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class LeaderMPCParams:
+    horizon_steps: int = 7
+    step_s: float = 0.1
+    driveline_bandwidth_per_s: float = 10.0
+    speed_weight: float = 5.0
+    accel_weight: float = 1.0
+    slack_weight: float = 1e4
+    accel_min_mps2: float = -4.0
+    accel_max_mps2: float = 3.0
+    input_min_mps2: float = -4.0
+    input_max_mps2: float = 3.0
+    speed_max_mps: float = 35.0
+
+
+def _prediction_matrices(n: int, ts: float, f: float):
+    """Condensed forward-Euler prediction: z(k) = S[k] z0 + T[k] u, k = 1..n (z = x, v, a)."""
+    ad = np.array([[1.0, ts, 0.0], [0.0, 1.0, ts], [0.0, 0.0, 1.0 - ts * f]])
+    bd = np.array([0.0, 0.0, ts * f])
+    s = np.zeros((n, 3, 3))
+    t = np.zeros((n, 3, n))
+    power = np.eye(3)
+    for k in range(n):
+        power = ad @ power
+        s[k] = power
+        # z(k+1) = ad z(k) + bd u(k)
+        if k > 0:
+            t[k] = ad @ t[k - 1]
+        t[k, :, k] = bd
+    return s, t
+
+
+class LeaderMPC:
+    """The leader's tracking MPC (see the module docstring)."""
+
+    def __init__(self, params: LeaderMPCParams, reference):
+        self.p = params
+        self.reference = reference
+        n, ts = params.horizon_steps, params.step_s
+        self._s, self._t = _prediction_matrices(n, ts, params.driveline_bandwidth_per_s)
+        tv, ta = self._t[:, 1, :], self._t[:, 2, :]
+        nz = 2 * n
+        P = np.zeros((nz, nz))
+        P[:n, :n] = 2.0 * (params.speed_weight * tv.T @ tv + params.accel_weight * ta.T @ ta)
+        P[n:, n:] = 2.0 * params.slack_weight * np.eye(n)
+        self._tv, self._ta = tv, ta
+        d = np.eye(n) - np.eye(n, k=-1)
+        eye = np.eye(n)
+        z = np.zeros((n, n))
+        # rows: accel bounds (n), soft v >= 0 (n), soft v <= vmax (n), comfort (n)
+        self._G = np.vstack([np.hstack([ta, z]), np.hstack([tv, eye]), np.hstack([tv, -eye]),
+                             np.hstack([d, z])])
+        self._P = P
+        self._lb = np.concatenate([np.full(n, params.input_min_mps2), np.zeros(n)])
+        self._ub = np.concatenate([np.full(n, params.input_max_mps2), np.full(n, np.inf)])
+        self._times = np.arange(1, n + 1) * ts
+        self._solver = piqp.DenseSolver()
+        st = self._solver.settings
+        st.verbose = False
+        st.eps_abs = 1e-9
+        st.eps_rel = 1e-10
+        self._ready = False
+        self.failures = 0
+
+    def _vectors(self, obs: Observation):
+        p, n = self.p, self.p.horizon_steps
+        z0 = np.array([0.0, obs.v_mps, obs.a_mps2])
+        v_free = self._s[:, 1, :] @ z0
+        a_free = self._s[:, 2, :] @ z0
+        vref = self.reference.speed_mps(obs.t_s + self._times)
+        c = np.zeros(2 * n)
+        c[:n] = 2.0 * (p.speed_weight * self._tv.T @ (v_free - vref)
+                       + p.accel_weight * self._ta.T @ a_free)
+        e0 = np.zeros(n)
+        e0[0] = obs.u_prev_mps2
+        h_l = np.concatenate([p.accel_min_mps2 - a_free, -v_free, np.full(n, -np.inf),
+                              p.step_s * p.input_min_mps2 + e0])
+        h_u = np.concatenate([p.accel_max_mps2 - a_free, np.full(n, np.inf),
+                              p.speed_max_mps - v_free, p.step_s * p.input_max_mps2 + e0])
+        return c, h_l, h_u
+
+    def tick(self, obs: Observation) -> Command:
+        p, n = self.p, self.p.horizon_steps
+        c, h_l, h_u = self._vectors(obs)
+        t0 = time.perf_counter()
+        if not self._ready:
+            self._solver.setup(np.asfortranarray(self._P), c, None, None,
+                               np.asfortranarray(self._G), h_l, h_u, self._lb, self._ub)
+            self._ready = True
+        else:
+            self._solver.update(c=c, h_l=h_l, h_u=h_u)
+        status = self._solver.solve()
+        solved = status == piqp.PIQP_SOLVED
+        if solved:
+            u_seq = np.clip(self._solver.result.x[:n], p.input_min_mps2, p.input_max_mps2)
+        else:
+            self.failures += 1
+            u_seq = np.full(n, p.input_min_mps2)
+        xs, vs, as_ = euler_rollout(obs.x_m, obs.v_mps, obs.a_mps2, u_seq, p.step_s,
+                                    p.driveline_bandwidth_per_s)
+        info = {"solve_time_s": time.perf_counter() - t0, "qp_solves": 1.0, "nodes": 1.0}
+        return Command(float(u_seq[0]), vs, as_, xs, eb=False, solved=solved, info=info)
+
+
+def make_leader(scenario, reference) -> LeaderMPC:
+    """The leader's MPC from a :class:`~cosim.config.Scenario` and its reference profile."""
+    pl, lc = scenario.platoon, scenario.leader.mpc
+    params = LeaderMPCParams(horizon_steps=scenario.controller.horizon_steps,
+                             step_s=scenario.timing.control_period_s,
+                             driveline_bandwidth_per_s=pl.driveline_bandwidth_per_s,
+                             speed_weight=lc.speed_weight, accel_weight=lc.accel_weight,
+                             accel_min_mps2=pl.accel_min_mps2, accel_max_mps2=pl.accel_max_mps2,
+                             input_min_mps2=pl.input_min_mps2, input_max_mps2=pl.input_max_mps2,
+                             speed_max_mps=pl.speed_max_mps)
+    return LeaderMPC(params, reference)

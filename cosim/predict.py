@@ -1,0 +1,172 @@
+"""What a receiver believes about each in-neighbor at a control tick.
+
+For each in-neighbor j, from the newest packet received from j (generated at ``t_gen``, of age
+``age = now - t_gen``):
+
+* **fresh** (``age <= fresh_age``; default: one beacon period plus the channel latency): j's
+  shared MPC plan shifted by its age, with zero uncertainty (source ``plan``); the plan covers
+  ``plan_t + k t_s`` for k = 0..N (k = 0 is the sender's state at the tick that computed it),
+  so after the shift its last steps are missing: they are extended with the mean of the GP the
+  packet carries (still zero std: the shared plan is treated as certain), or held when there is
+  no GP;
+* **timeout** (not fresh): the GP carried by the packet forecasts j's speed (mean and std) at
+  the horizon times, and j's position integrates the mean speed from the packet's position (the
+  paper's double integral) (source ``gp``); without a GP the packet's speed is held and the
+  position dead-reckoned with it (source ``hold``).
+
+``mode = "hold"`` skips the forecast and always holds the last packet's values (the linear
+baseline's default). In every case the belief's positions beyond ``k = 0`` follow the
+controllers' forward-Euler model of the believed speeds (``x[k+1] = x[k] + t_s v[k]``).
+
+At t = 0 every receiver holds a packet generated one beacon period earlier with the initial
+steady state (the platoon was cruising before the scenario starts), so that the first tick
+has beliefs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .control.base import Belief
+from .network.beacon import Beacon
+from .network.channel import US_PER_S
+
+__all__ = ["Predictor"]
+
+
+class Predictor:
+    """Builds beliefs from packets, caching per (packet, tick) what several receivers share.
+
+    Parameters
+    ----------
+    horizon_steps : int
+        N.
+    step_s : float
+        The control period t_s (the plan's and the horizon's step).
+    fresh_age_s : float
+        Largest packet age still considered fresh.
+    """
+
+    def __init__(self, horizon_steps: int, step_s: float, fresh_age_s: float):
+        self.n = horizon_steps
+        self.step_s = step_s
+        self.step_us = int(round(step_s * US_PER_S))
+        self.fresh_age_us = int(round(fresh_age_s * US_PER_S))
+        self._k = np.arange(horizon_steps + 1, dtype=float)
+        self._models: dict[tuple[int, int], object] = {}
+        self._beliefs: dict[tuple[int, int, str], Belief] = {}
+        self._now_us = -1
+
+    # -- public -----------------------------------------------------------------------------
+
+    def belief(self, pkt: Beacon, now_us: int, mode: str = "predict") -> Belief:
+        """The belief about ``pkt.sender`` at ``now_us`` from its newest packet ``pkt``."""
+        if now_us != self._now_us:
+            self._beliefs.clear()
+            self._now_us = now_us
+            if len(self._models) > 256:
+                self._prune_models()
+        age_us = now_us - pkt.t_gen_us
+        if mode == "hold":
+            kind = "hold"
+        elif age_us <= self.fresh_age_us:
+            kind = "plan"
+        elif pkt.has_gp:
+            kind = "gp"
+        else:
+            kind = "hold"
+        key = (pkt.sender, pkt.seq, kind)
+        b = self._beliefs.get(key)
+        if b is None:
+            b = getattr(self, "_" + kind)(pkt, age_us)
+            self._beliefs[key] = b
+        return b
+
+    def gp_model(self, pkt: Beacon):
+        """The GP the packet carries (cached per packet), or ``None`` without one."""
+        if not pkt.has_gp:
+            return None
+        key = (pkt.sender, pkt.seq)
+        model = self._models.get(key)
+        if model is None:
+            from .gp import GPModel  # local: the GP module is only needed with GP packets
+
+            m = len(pkt.speed_samples_mps)
+            times = (np.arange(m, dtype=float) - (m - 1)) * pkt.sample_period_s
+            model = GPModel(times, np.asarray(pkt.speed_samples_mps), gamma_s=pkt.gp_gamma_s,
+                            noise_mps=pkt.gp_noise_mps, signal_mps=pkt.gp_signal_mps,
+                            mean=pkt.gp_mean)
+            self._models[key] = model
+        return model
+
+    def gp_forecast(self, pkt: Beacon, times_s: np.ndarray):
+        """GP mean and std of the sender's speed at ``times_s`` after generation."""
+        return self.gp_model(pkt).predict(times_s)
+
+    def plan_speeds(self, pkt: Beacon, now_us: int) -> np.ndarray:
+        """The shared plan's speeds at now + k t_s (k = 0..N); NaN beyond the plan."""
+        j = (now_us - pkt.plan_t_us) / self.step_us + self._k
+        return np.interp(j, np.arange(len(pkt.plan_v_mps)), pkt.plan_v_mps, right=np.nan)
+
+    # -- belief kinds ----------------------------------------------------------------------
+
+    def _euler_positions(self, x0: float, v: np.ndarray) -> np.ndarray:
+        x = np.empty(self.n + 1)
+        x[0] = x0
+        np.cumsum(v[:-1] * self.step_s, out=x[1:])
+        x[1:] += x0
+        return x
+
+    def _hold(self, pkt: Beacon, age_us: int) -> Belief:
+        v = np.full(self.n + 1, pkt.v_mps)
+        x = self._euler_positions(pkt.x_m + pkt.v_mps * age_us / US_PER_S, v)
+        return Belief.create(pkt.sender, "hold", age_us / US_PER_S, x, v, np.zeros(self.n + 1),
+                             np.full(self.n + 1, pkt.a_mps2), pkt.u_mps2)
+
+    def _plan(self, pkt: Beacon, age_us: int) -> Belief:
+        full_v = np.asarray(pkt.plan_v_mps)
+        grid = np.arange(len(full_v), dtype=float)
+        j = (age_us + pkt.t_gen_us - pkt.plan_t_us) / self.step_us + self._k
+        v = np.interp(j, grid, full_v, right=np.nan)
+        a = np.interp(j, grid, pkt.plan_a_mps2, right=np.nan)
+        missing = np.isnan(v)
+        if missing.any():
+            if pkt.has_gp:
+                times_s = j[missing] * self.step_s - (pkt.t_gen_us - pkt.plan_t_us) / US_PER_S
+                v[missing] = self.gp_forecast(pkt, times_s)[0]
+            else:
+                v[missing] = full_v[-1]
+            a[missing] = _forward_difference(v, self.step_s)[missing]
+        # position now: on the sender's own (Euler, piecewise-linear) predicted path
+        last = len(full_v) - 1
+        if j[0] <= last:
+            x0 = float(np.interp(j[0], grid, pkt.plan_x_m))
+        else:
+            x0 = pkt.plan_x_m[-1] + (j[0] - last) * self.step_s * full_v[-1]
+        x = self._euler_positions(x0, v)
+        return Belief.create(pkt.sender, "plan", age_us / US_PER_S, x, v, np.zeros(self.n + 1),
+                             a, pkt.u_mps2)
+
+    def _gp(self, pkt: Beacon, age_us: int) -> Belief:
+        model = self.gp_model(pkt)
+        q = age_us / US_PER_S + self._k * self.step_s
+        mean, std = model.predict(q)
+        x0 = float(model.position(pkt.x_m, q[:1])[0])
+        x = self._euler_positions(x0, mean)
+        a = _forward_difference(mean, self.step_s)
+        return Belief.create(pkt.sender, "gp", age_us / US_PER_S, x, mean, std, a,
+                             pkt.u_mps2)
+
+    def _prune_models(self) -> None:
+        newest: dict[int, int] = {}
+        for s, q in self._models:
+            newest[s] = max(newest.get(s, q), q)
+        self._models = {k: m for k, m in self._models.items() if k[1] >= newest[k[0]] - 50}
+
+
+def _forward_difference(v: np.ndarray, step_s: float) -> np.ndarray:
+    """Accelerations (v[k+1] - v[k]) / step, the last one repeated."""
+    a = np.empty_like(v)
+    a[:-1] = np.diff(v) / step_s
+    a[-1] = a[-2] if len(v) > 1 else 0.0
+    return a

@@ -1,0 +1,170 @@
+"""Run results as tidy DataFrames, and their writers (CSV + manifest.json).
+
+Files written by :meth:`RunResult.write`:
+
+* ``timeseries.csv``: one row per control tick and vehicle: ``t_s, vehicle, x_m, v_mps,
+  a_mps2, u_mps2, gap_m, gap_error_m, eb, solved, nodes`` (true states; ``gap_m`` = x_{n-1} -
+  x_n - l_v, empty for the leader; ``eb`` = the controller's emergency-braking status);
+* ``packets.csv``: one row per packet per link: ``t_send_s, sender, receiver, seq, delivered,
+  latency_s, t_recv_s`` (latency and receive time empty when lost);
+* ``metrics.csv``: long format ``vehicle, metric, value`` (vehicle ``all`` = platoon totals);
+* ``predictions.csv`` (with ``output.predictions = true``): forecast vs truth per step;
+* ``manifest.json``: resolved config, config hash, seed, versions, wall time.
+
+CSV files depend only on the scenario (bit-identical for the same inputs); wall-clock figures
+go to the manifest only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .config import Scenario
+from .engine import RunTrace
+from .metrics import compute_metrics, true_gaps
+from .network.channel import US_PER_S
+
+__all__ = ["RunResult", "versions"]
+
+DEPENDENCIES = ("numpy", "scipy", "simpy", "piqp", "networkx", "pandas", "daqp")
+
+
+def versions() -> dict[str, str]:
+    """Versions of cosim, Python and the dependencies that shape results."""
+    out = {"python": platform.python_version()}
+    for name in ("cosim", *DEPENDENCIES):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+@dataclass
+class RunResult:
+    """The outcome of one run: tidy tables plus the manifest."""
+
+    scenario: Scenario
+    trace: RunTrace
+    metrics: pd.DataFrame
+    extra_tables: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+    @classmethod
+    def from_trace(cls, scenario: Scenario, trace: RunTrace) -> RunResult:
+        return cls(scenario, trace, compute_metrics(trace, scenario))
+
+    # -- tables ----------------------------------------------------------------------------
+
+    @property
+    def timeseries(self) -> pd.DataFrame:
+        """One row per tick and vehicle (tick-major order)."""
+        tr, sc = self.trace, self.scenario
+        k, n = tr.x_m.shape
+        gaps = true_gaps(tr, sc.platoon.length_m)
+        desired = sc.platoon.headway_s * tr.v_mps + sc.platoon.standstill_m
+        return pd.DataFrame({
+            "t_s": np.repeat(tr.t_s, n),
+            "vehicle": np.tile(np.arange(n), k),
+            "x_m": tr.x_m.ravel(),
+            "v_mps": tr.v_mps.ravel(),
+            "a_mps2": tr.a_mps2.ravel(),
+            "u_mps2": tr.u_mps2.ravel(),
+            "gap_m": gaps.ravel(),
+            "gap_error_m": (gaps - desired).ravel(),
+            "eb": tr.eb.ravel().astype(np.int8),
+            "solved": tr.solved.ravel().astype(np.int8),
+            "nodes": tr.nodes.ravel().astype(np.int64),
+        })
+
+    @property
+    def packets(self) -> pd.DataFrame:
+        """One row per packet per link, in sending order."""
+        p = self.trace.packets
+        t_send = np.array([r[0] for r in p], dtype=np.int64)
+        lat = np.array([np.nan if r[4] is None else r[4] for r in p], dtype=float)
+        return pd.DataFrame({
+            "t_send_s": t_send / US_PER_S,
+            "sender": np.array([r[1] for r in p], dtype=np.int64),
+            "receiver": np.array([r[2] for r in p], dtype=np.int64),
+            "seq": np.array([r[3] for r in p], dtype=np.int64),
+            "delivered": np.isfinite(lat).astype(np.int8),
+            "latency_s": lat / US_PER_S,
+            "t_recv_s": (t_send + lat) / US_PER_S,
+        })
+
+    def metric(self, name: str, vehicle: int | str = "all") -> float:
+        """One metric's value."""
+        m = self.metrics
+        sel = m[(m.metric == name) & (m.vehicle == str(vehicle))]
+        if sel.empty:
+            raise KeyError(f"no metric {name!r} for vehicle {vehicle!r}")
+        return float(sel.value.iloc[0])
+
+    def manifest(self) -> dict:
+        sc, tr = self.scenario, self.trace
+        return {
+            "cosim": "run",
+            "config": sc.to_dict(),
+            "config_hash": sc.config_hash(),
+            "seed": sc.seed,
+            "trial": sc.trial,
+            "versions": versions(),
+            "timing": {"wall_time_s": tr.wall_time_s, "simpy_events": tr.events,
+                       "events_per_s": tr.events / tr.wall_time_s if tr.wall_time_s else None,
+                       "solve_time_s_total": float(tr.solve_time_s.sum()),
+                       "solve_time_s_median_follower": float(np.median(
+                           tr.solve_time_s[:, 1:])) if tr.solve_time_s.shape[1] > 1 else None},
+        }
+
+    def summary(self) -> str:
+        """Per-vehicle summary: min gap, EB seconds, collisions."""
+        m = self.metrics.pivot(index="vehicle", columns="metric", values="value")
+        n = self.scenario.platoon.n_vehicles
+        lines = [f"{'vehicle':>7}  {'min gap [m]':>11}  {'EB [s]':>7}  {'collisions':>10}"]
+        for v in [str(i) for i in range(n)] + ["all"]:
+            g = m.loc[v, "min_gap_m"]
+            gtxt = "-" if not np.isfinite(g) else f"{g:.2f}"
+            lines.append(f"{v:>7}  {gtxt:>11}  {m.loc[v, 'eb_duration_s']:>7.1f}  "
+                         f"{int(m.loc[v, 'collisions']):>10d}")
+        return "\n".join(lines)
+
+    # -- writing ---------------------------------------------------------------------------
+
+    def tables(self) -> dict[str, pd.DataFrame]:
+        out = {}
+        if self.scenario.output.timeseries:
+            out["timeseries"] = self.timeseries
+        if self.scenario.output.packets:
+            out["packets"] = self.packets
+        out["metrics"] = self.metrics
+        out.update(self.extra_tables)
+        return out
+
+    def write(self, out_dir: str | Path) -> list[Path]:
+        """Write every table as CSV plus ``manifest.json`` into ``out_dir`` (atomically)."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        written = []
+        for name, df in self.tables().items():
+            written.append(_atomic_csv(df, out / f"{name}.csv"))
+        path = out / "manifest.json"
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.manifest(), indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, path)
+        written.append(path)
+        return written
+
+
+def _atomic_csv(df: pd.DataFrame, path: Path) -> Path:
+    tmp = path.with_suffix(".csv.tmp")
+    df.to_csv(tmp, index=False, lineterminator="\n")
+    os.replace(tmp, path)
+    return path

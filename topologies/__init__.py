@@ -1,0 +1,1 @@
+"""The catalogue of named information-flow topologies (one TOML file each)."""
