@@ -1,0 +1,111 @@
+"""Scenario schema: defaults, strict validation, overrides, the generated TOML reference."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+import pytest
+
+from cosim import ConfigError, Scenario
+from cosim.config import parse_override, schema_rows
+
+
+def test_defaults_are_the_papers_fig4_experiment():
+    sc = Scenario()
+    assert sc.duration_s == 60.0
+    assert sc.platoon.n_vehicles == 10
+    assert sc.platoon.headway_s == 0.6
+    assert sc.platoon.length_m == 5.0 and sc.platoon.standstill_m == 2.0
+    assert sc.platoon.eb_threshold_m == 0.5
+    assert sc.platoon.driveline_bandwidth_per_s == 10.0
+    assert (sc.platoon.accel_min_mps2, sc.platoon.accel_max_mps2) == (-4.0, 3.0)
+    assert (sc.platoon.input_min_mps2, sc.platoon.input_max_mps2) == (-4.0, 3.0)
+    assert sc.timing.control_period_s == 0.1 and sc.timing.beacon_period_s == 0.1
+    assert sc.controller.horizon_steps == 7
+    assert sc.channel.per == 0.0 and sc.channel.latency_s == 0.0
+    assert sc.topology.name == "r_look_ahead" and sc.topology.r == 1
+    assert sc.leader.profile == "paper"
+    assert sc.controller.smpc.prob_weight == 10.0
+    assert math.isclose(sc.controller.smpc.chance_level_per_step ** 7, 0.01 ** 7)
+
+
+def test_toml_reference_round_trips_and_documents_every_key():
+    sc = Scenario().with_overrides({"channel.per": 0.3, "topology.r": 4})
+    text = sc.to_toml()
+    assert Scenario.from_dict(tomllib.loads(text)) == sc
+    for row in schema_rows():
+        leaf = row["key"].rsplit(".", 1)[-1]
+        assert f"\n{leaf} = " in text, row["key"]
+        assert row["doc"] in text
+    assert "[m/s^2]" in text and "[s]" in text
+
+
+@pytest.mark.parametrize("overrides, key, fragment", [
+    ({"channel.per": 1.5}, "channel.per", "<= 1.0"),
+    ({"channel.latency_s": -0.1}, "channel.latency_s", ">= 0.0"),
+    ({"topology.r": 0}, "topology.r", ">= 1"),
+    ({"topology.r": 10}, "topology.r", "n_vehicles - 1 = 9"),
+    ({"platoon.n_vehicles": 2.5}, "platoon.n_vehicles", "integer"),
+    ({"platoon.headway_s": "fast"}, "platoon.headway_s", "number"),
+    ({"leader.profile": "sine"}, "leader.profile", '"paper"'),
+    ({"output.predictions": 1}, "output.predictions", "true or false"),
+    ({"duration_s": float("nan")}, "duration_s", "finite"),
+])
+def test_invalid_values_name_the_key_and_the_allowed_range(overrides, key, fragment):
+    with pytest.raises(ConfigError) as err:
+        Scenario().with_overrides(overrides)
+    assert err.value.key == key
+    assert key in str(err.value) and fragment in str(err.value)
+
+
+def test_unknown_keys_are_errors_never_warnings():
+    with pytest.raises(ConfigError, match="unknown key 'channel.pre'"):
+        Scenario().with_overrides({"channel.pre": 0.1})
+    with pytest.raises(ConfigError, match="unknown key 'platon'"):
+        Scenario.from_dict({"platon": {"n_vehicles": 3}})
+    with pytest.raises(ConfigError, match="unknown key 'controller.smpc.cd'"):
+        Scenario.from_dict({"controller": {"smpc": {"cd": 1.0}}})
+
+
+def test_from_toml_resolves_relative_paths_and_reports_bad_files(tmp_path):
+    (tmp_path / "trace.csv").write_text("time_s,speed_mps\n0,10\n5,12\n")
+    f = tmp_path / "s.toml"
+    f.write_text('duration_s = 5.0\n[leader]\nprofile = "trace"\ntrace_csv = "trace.csv"\n')
+    sc = Scenario.from_toml(f)
+    assert sc.leader.trace_csv == str(tmp_path / "trace.csv")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("duration_s = = 3\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        Scenario.from_toml(bad)
+    with pytest.raises(ConfigError, match="no such scenario file"):
+        Scenario.from_toml(tmp_path / "missing.toml")
+
+
+def test_overrides_parse_toml_values_and_fall_back_to_strings():
+    assert parse_override("channel.per=0.5") == ("channel.per", 0.5)
+    assert parse_override("gp.enabled=false") == ("gp.enabled", False)
+    assert parse_override("topology.name=leader_only") == ("topology.name", "leader_only")
+    assert parse_override("leader.table_speed_mps=[1, 2]") == ("leader.table_speed_mps", [1, 2])
+    with pytest.raises(ConfigError):
+        parse_override("channel.per")
+
+
+def test_loading_never_executes_anything(tmp_path):
+    marker = tmp_path / "pwned"
+    payload = f"__import__('os').system('touch {marker}')"
+    f = tmp_path / "evil.toml"
+    f.write_text(f'[topology]\nname = "{payload}"\n')
+    sc = Scenario.from_toml(f)  # a plain string, never evaluated
+    assert sc.topology.name == payload
+    import cosim
+
+    with pytest.raises(ConfigError, match="neither a catalogue topology"):
+        cosim.run(sc.with_overrides({"duration_s": 0.5}))
+    assert not marker.exists()
+
+
+def test_config_hash_identifies_the_resolved_config():
+    a, b = Scenario(), Scenario()
+    assert a.config_hash() == b.config_hash()
+    assert a.config_hash() != a.with_overrides({"seed": 1}).config_hash()

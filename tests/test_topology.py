@@ -1,0 +1,83 @@
+"""Topology builders, the catalogue and validation."""
+
+from __future__ import annotations
+
+import networkx as nx
+import pytest
+
+from cosim import ConfigError
+from cosim.config import TopologyConfig
+from cosim.topology import (BUILDERS, catalogue, in_neighbors, load_topology,
+                            predecessor_following, r_look_ahead, validate)
+
+
+@pytest.mark.parametrize("r", range(1, 10))
+def test_r_look_ahead_has_fewer_links_near_the_front(r):
+    g = r_look_ahead(10, r)
+    assert g.in_degree(0) == 0
+    for n in range(1, 10):
+        assert in_neighbors(g, n) == tuple(range(max(0, n - r), n))
+    assert g.number_of_edges() == sum(min(n, r) for n in range(1, 10))
+
+
+def test_predecessor_following_is_one_look_ahead():
+    assert nx.utils.graphs_equal(predecessor_following(10), r_look_ahead(10, 1)) or \
+        set(predecessor_following(10).edges) == set(r_look_ahead(10, 1).edges)
+
+
+def test_catalogue_resolves_names_and_every_entry_is_valid():
+    cat = catalogue()
+    assert {"r_look_ahead", "predecessor_following", "bidirectional"} <= set(cat)
+    for name in cat:
+        g = load_topology(TopologyConfig(name=name, r=3), 10)
+        validate(g, 10)
+        assert nx.number_of_selfloops(g) == 0
+        assert all(g.in_degree(m) >= 1 for m in range(1, 10))
+
+
+def test_builders_registry_is_read_only():
+    with pytest.raises(TypeError):
+        BUILDERS["x"] = None  # type: ignore[index]
+
+
+def test_file_topologies_by_path(tmp_path):
+    f = tmp_path / "mine.toml"
+    f.write_text('description = "x"\n[[edge]]\nfrom = 0\nto = 1\nper = 0.2\n'
+                 '[[edge]]\nfrom = 1\nto = 2\n')
+    g = load_topology(TopologyConfig(name=str(f)), 3)
+    assert set(g.edges) == {(0, 1), (1, 2)} and g.edges[0, 1]["per"] == 0.2
+    e = tmp_path / "edges.txt"
+    e.write_text("# sender receiver\n0 1\n1,2\n")
+    assert set(load_topology(TopologyConfig(name=str(e)), 3).edges) == {(0, 1), (1, 2)}
+    gm = tmp_path / "g.graphml"
+    h = nx.DiGraph()
+    h.add_edge("0", "1")
+    h.add_edge("0", "2")
+    nx.write_graphml(h, gm)
+    assert set(load_topology(TopologyConfig(name=str(gm)), 3).edges) == {(0, 1), (0, 2)}
+
+
+@pytest.mark.parametrize("body, fragment", [
+    ('[[edge]]\nfrom = 1\nto = 1\n[[edge]]\nfrom = 0\nto = 2\n', "self-loop"),
+    ('[[edge]]\nfrom = 0\nto = 7\n[[edge]]\nfrom = 0\nto = 2\n[[edge]]\nfrom = 0\nto = 1\n',
+     "vehicle 7 is out of range"),
+    ('[[edge]]\nfrom = 0\nto = 1\n', r"follower\(s\) \[2\] hear nobody"),
+    ('[[edge]]\nfrom = "a"\nto = 1\n', "must be a vehicle id"),
+    ('builder = "star"\n', "unknown builder"),
+    ('builder = "r_look_ahead"\n[params]\nq = 2\n', "takes no parameter 'q'"),
+    ('colour = "red"\n', "unknown key 'colour'"),
+])
+def test_bad_topology_files_name_the_problem(tmp_path, body, fragment):
+    f = tmp_path / "bad.toml"
+    f.write_text(body)
+    with pytest.raises(ConfigError, match=fragment):
+        load_topology(TopologyConfig(name=str(f)), 3)
+
+
+def test_isolated_followers_need_the_flag(tmp_path):
+    f = tmp_path / "iso.txt"
+    f.write_text("0 1\n")
+    with pytest.raises(ConfigError, match="hear nobody"):
+        load_topology(TopologyConfig(name=str(f)), 3)
+    g = load_topology(TopologyConfig(name=str(f), allow_isolated=True), 3)
+    assert g.in_degree(2) == 0

@@ -1,0 +1,74 @@
+"""The exact plant and the leader profiles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from cosim import ConfigError
+from cosim.config import LeaderConfig
+from cosim.leader import make_profile, read_trace
+from cosim.vehicle import Plant, PlantParams, exact_discretisation
+
+
+def test_exact_discretisation_matches_ode_integration():
+    f, h, u = 10.0, 0.1, -3.0
+    phi, gamma = exact_discretisation(f, h)
+    s0 = np.array([1.0, 20.0, 0.5])
+    sol = solve_ivp(lambda t, s: [s[1], s[2], f * (u - s[2])], (0, h), s0, rtol=1e-12,
+                    atol=1e-12)
+    assert np.allclose(phi @ s0 + gamma * u, sol.y[:, -1], atol=1e-9)
+
+
+def test_plant_stops_at_zero_speed_and_stays_stopped_while_braking():
+    p = Plant([0.0, -10.0], [1.0, 1.0], [0.0, 0.0], PlantParams(), 0.01)
+    p.u_mps2[:] = -4.0
+    for _ in range(200):
+        p.step()
+        assert (p.v_mps >= 0.0).all()
+    assert np.all(p.v_mps == 0.0) and np.all(p.a_mps2 == 0.0)
+    # exact stopping distance with the lag: v(t) = 1 - 4 (t - (1 - e^{-10 t}) / 10) = 0 at
+    # t = 0.34688 s, x(t) = 0.20623 m; the zero crossing is resolved to O(h^2)
+    assert p.x_m[0] == pytest.approx(0.2062267, abs=1e-4)
+    p.u_mps2[:] = 1.0
+    p.step()
+    assert (p.v_mps > 0.0).all()
+
+
+def test_plant_tracks_min_gap_and_collision_onsets():
+    p = Plant([0.0, -6.0], [0.0, 2.0], [0.0, 0.0], PlantParams(length_m=5.0), 0.01)
+    for _ in range(100):
+        p.step()
+    assert p.collisions[1] == 1 and p.min_gap_m[1] < 0.0 and p.collision_time_s[1] > 0.0
+
+
+def test_paper_and_table_profiles():
+    paper = make_profile(LeaderConfig())
+    assert paper.speed_mps(14.99) == 27.0 and paper.speed_mps(15.0) == 0.0
+    assert paper.speed_mps(30.0) == 25.0 and paper.initial_speed_mps == 27.0
+    lin = make_profile(LeaderConfig(profile="table", table_time_s=[0.0, 10.0],
+                                    table_speed_mps=[10.0, 20.0], table_interpolation="linear"))
+    assert lin.speed_mps(5.0) == pytest.approx(15.0) and lin.speed_mps(50.0) == 20.0
+
+
+@pytest.mark.parametrize("body, fragment", [
+    ("time_s,speed_mps\n0,10\n1,nan\n", "non-finite"),
+    ("time_s,speed_mps\n0,10\n0,11\n", "strictly increasing"),
+    ("time_s,speed_mps\n0,10\n1,-1\n", "< 0"),
+    ("t,v\n0,10\n", "time_s,speed_mps"),
+    ("time_s,speed_mps\n0,abc\n", "not two numbers"),
+    ("time_s,speed_mps\n", "no data rows"),
+])
+def test_bad_traces_are_rejected_with_the_row(tmp_path, body, fragment):
+    f = tmp_path / "trace.csv"
+    f.write_text(body)
+    with pytest.raises(ConfigError, match=fragment):
+        read_trace(f)
+
+
+def test_trace_profile_interpolates(tmp_path):
+    f = tmp_path / "trace.csv"
+    f.write_text("time_s,speed_mps\n0,0\n10,20\n")
+    prof = make_profile(LeaderConfig(profile="trace", trace_csv=str(f)))
+    assert prof.speed_mps(5.0) == pytest.approx(10.0) and prof.initial_speed_mps == 0.0
