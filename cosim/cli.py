@@ -79,7 +79,7 @@ def _cmd_topologies(args) -> int:
 def _cmd_bench(args) -> int:
     from .bench import run_bench
 
-    return run_bench(args.what, args.extra, out=args.out, quick=args.quick)
+    return run_bench(args.what, args.options, out=args.out, quick=args.quick)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -113,7 +113,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("what", choices=("engine", "gp", "mpc"))
     b.add_argument("--out", default=None, help="also write the markdown report here")
     b.add_argument("--quick", action="store_true", help="fewer repetitions")
-    b.add_argument("extra", nargs=argparse.REMAINDER, help="options for the benchmark")
+    b.add_argument("-o", "--option", dest="options", action="append", default=[],
+                   metavar="KEY=VALUE", help="benchmark option, e.g. -o repeats=9 (repeatable)")
     b.set_defaults(func=_cmd_bench)
     return p
 
