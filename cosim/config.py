@@ -246,15 +246,22 @@ class TimingConfig(_Section):
     beacon_offset_s: float = param(0.0, "beacons leave this long after the sender's tick "
                                    "(0 = right after it, same instant)", unit="s", ge=0.0,
                                    le=10.0)
+    beacon_phase: str = param("aligned", "aligned: every vehicle beacons at the same instants; "
+                              "random: each vehicle gets a fixed random phase in [0, t_c) "
+                              "(keyed stream, quantised to the plant step)",
+                              choices=("aligned", "random"))
+    beacon_jitter_s: float = param(0.0, "each beacon is delayed by a uniform random jitter "
+                                   "in [0, this] (keyed stream, quantised to the plant step)",
+                                   unit="s", ge=0.0, le=1.0)
     plant_step_s: float = param(0.01, "exact-integration sub-step of the plant; must divide "
                                 "the control period", unit="s", ge=1e-4, le=1.0)
 
     def _check(self) -> None:
-        ratio = self.control_period_s / self.plant_step_s
-        if abs(ratio - round(ratio)) > 1e-9:
-            raise ConfigError(f"timing.plant_step_s = {self.plant_step_s} must divide "
-                              f"timing.control_period_s = {self.control_period_s}",
-                              "timing.plant_step_s")
+        for key in ("control_period_s", "beacon_period_s", "beacon_offset_s"):
+            ratio = getattr(self, key) / self.plant_step_s
+            if abs(ratio - round(ratio)) > 1e-9:
+                raise ConfigError(f"timing.{key} = {getattr(self, key)} must be a multiple of "
+                                  f"timing.plant_step_s = {self.plant_step_s}", f"timing.{key}")
 
 
 TimingConfig = _kw(TimingConfig, "timing.")
@@ -303,12 +310,74 @@ LeaderConfig = _kw(LeaderConfig, "leader.")
 
 
 class ChannelConfig(_Section):
-    """The wireless links (every directed link of the topology has its own loss stream)."""
+    """The wireless links (every directed link of the topology has its own loss stream).
 
-    model: str = param("bernoulli", "loss model of every link", choices=("bernoulli",))
+    Every key can also be set per link as an attribute of a topology edge (``[[edge]]``
+    tables), e.g. ``model = "gilbert_elliott"`` and ``p_gb = 0.05``; see
+    :mod:`cosim.network.channel`.
+    """
+
+    model: str = param("bernoulli", "loss model of every link: i.i.d. (bernoulli), two-state "
+                       "bursty (gilbert_elliott), C-V2X inter-packet-gap chain (ipg_markov), "
+                       "PER vs distance table (distance)",
+                       choices=("bernoulli", "gilbert_elliott", "ipg_markov", "distance"))
     per: float = param(0.0, "packet error rate of the Bernoulli model", ge=0.0, le=1.0)
+    p_gb: float = param(0.1, "Gilbert-Elliott: probability per packet of a good -> bad "
+                        "transition", ge=0.0, le=1.0)
+    p_bg: float = param(0.5, "Gilbert-Elliott: probability per packet of a bad -> good "
+                        "transition (mean bad sojourn 1/p_bg packets)", ge=0.0, le=1.0)
+    loss_good: float = param(0.0, "Gilbert-Elliott: loss probability in the good state",
+                             ge=0.0, le=1.0)
+    loss_bad: float = param(1.0, "Gilbert-Elliott: loss probability in the bad state",
+                            ge=0.0, le=1.0)
+    ipg_matrix_csv: str = param("", "IPG-Markov: transition matrix CSV (rows = current "
+                                "inter-packet gap, columns = next, in beacon slots); empty = "
+                                "the packaged C-V2X matrix")
+    distance_m: tuple[float, ...] = param([0.0, 100.0, 200.0, 300.0], "distance model: "
+                                          "breakpoints of the PER table, strictly increasing",
+                                          unit="m", ge=0.0, le=1e5)
+    distance_per: tuple[float, ...] = param([0.05, 0.2, 0.5, 0.9], "distance model: PER at "
+                                            "the breakpoints (linear in between, held beyond "
+                                            "the ends)", ge=0.0, le=1.0)
+    latency_model: str = param("constant", "latency of every delivered packet: constant "
+                               "(latency_s), uniform, shifted exponential, or empirical "
+                               "(resampled from latency_csv)",
+                               choices=("constant", "uniform", "exponential", "empirical"))
     latency_s: float = param(0.0, "constant latency of every delivered packet", unit="s",
                              ge=0.0, le=10.0)
+    latency_min_s: float = param(0.0, "uniform latency: lower bound", unit="s", ge=0.0,
+                                 le=10.0)
+    latency_max_s: float = param(0.1, "uniform latency: upper bound (>= latency_min_s)",
+                                 unit="s", ge=0.0, le=10.0)
+    latency_shift_s: float = param(0.0, "exponential latency: shift (the minimum latency)",
+                                   unit="s", ge=0.0, le=10.0)
+    latency_exp_mean_s: float = param(0.01, "exponential latency: mean of the exponential "
+                                      "part (mean latency = shift + this)", unit="s", ge=0.0,
+                                      le=10.0)
+    latency_csv: str = param("", "empirical latency: one-column CSV of latencies in seconds "
+                             "(optional header, # comments); drawn by inverse CDF")
+
+    def _check(self) -> None:
+        if self.p_gb + self.p_bg <= 0.0:
+            raise ConfigError("channel.p_gb and channel.p_bg are both 0: the Gilbert-Elliott "
+                              "chain has no stationary distribution; allowed: p_gb + p_bg > 0",
+                              "channel.p_gb")
+        if self.latency_min_s > self.latency_max_s:
+            raise ConfigError(f"channel.latency_min_s = {self.latency_min_s!r} s is greater "
+                              f"than channel.latency_max_s = {self.latency_max_s!r} s; "
+                              "allowed: latency_min_s <= latency_max_s",
+                              "channel.latency_min_s")
+        d, p = self.distance_m, self.distance_per
+        if not d or len(d) != len(p):
+            raise ConfigError(f"channel.distance_m and channel.distance_per must be non-empty "
+                              f"and of equal length (got {len(d)} and {len(p)})",
+                              "channel.distance_m")
+        if any(b <= a for a, b in zip(d, d[1:], strict=False)):
+            raise ConfigError(f"channel.distance_m = {list(d)} must be strictly increasing",
+                              "channel.distance_m")
+        if self.latency_model == "empirical" and not self.latency_csv:
+            raise ConfigError('channel.latency_csv: required when channel.latency_model = '
+                              '"empirical"', "channel.latency_csv")
 
 
 ChannelConfig = _kw(ChannelConfig, "channel.")

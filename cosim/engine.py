@@ -29,7 +29,7 @@ from simpy.core import Environment
 from . import rng
 from .config import ConfigError, Scenario
 from .control import make_follower
-from .control.base import Command, Observation, euler_rollout
+from .control.base import Observation
 from .control.leader_mpc import make_leader
 from .leader import make_profile
 from .network.beacon import Beacon, PacketTable
@@ -60,6 +60,11 @@ class PhasedTimeout(simpy.events.Event):
 
 def _us(seconds: float) -> int:
     return int(round(seconds * US_PER_S))
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 @dataclass
@@ -175,8 +180,10 @@ class Simulation:
         m = sc.gp.samples
         self.history = [deque([v0] * m, maxlen=m) for _ in range(n)]
         self.u_prev = np.zeros(n)
-        self.last_cmd: list[Command | None] = [None] * n
         self.last_tick_us = [0] * n
+        self.samples = [_readonly(np.full(m, v0)) for _ in range(n)]
+        self.plan_arrays: list[tuple[np.ndarray, ...]] = [()] * n
+        self.pred_rows: list | None = [] if sc.output.predictions else None
         self.seq = [0] * n
         self.gp_params = [self._initial_gp() for _ in range(n)]
         self.gp_fitted_at = [-1] * n
@@ -212,12 +219,13 @@ class Simulation:
             x = float(self.plant.x_m[s]) - v0 * self.beacon_us / US_PER_S
             xs = x + self.ts * v0 * np.arange(self.horizon + 1)
             g = self.gp_params[s]
+            flat = _readonly(np.full(self.horizon + 1, v0))
             pkt = Beacon(sender=s, seq=-1, t_gen_us=t_gen, x_m=x, v_mps=v0, a_mps2=0.0,
-                         u_mps2=0.0, speed_samples_mps=tuple(self.history[s]),
+                         u_mps2=0.0, speed_samples_mps=self.samples[s],
                          sample_period_s=self.ts, gp_gamma_s=g[0], gp_noise_mps=g[1],
                          gp_signal_mps=g[2], gp_mean=self.sc.gp.mean, plan_t_us=t_gen,
-                         plan_x_m=tuple(xs), plan_v_mps=(v0,) * (self.horizon + 1),
-                         plan_a_mps2=(0.0,) * (self.horizon + 1), plan_step_s=self.ts)
+                         plan_x_m=_readonly(xs), plan_v_mps=flat,
+                         plan_a_mps2=_readonly(np.zeros(self.horizon + 1)), plan_step_s=self.ts)
             for link in self.out_links[s]:
                 self.tables[link.receiver].latest[s] = pkt
 
@@ -239,12 +247,27 @@ class Simulation:
     def _beacon_proc(self, env, i: int):
         if not self.out_links[i] and not self.sc.output.predictions:
             return
-        t = self.offset_us
-        while t < self.duration_us:
+        tm = self.sc.timing
+        jitter = rng.stream(self.sc.seed, self.sc.trial, "jitter", i)
+        phase_us = self.offset_us
+        if tm.beacon_phase == "random":
+            phase_us += self._quantise(jitter.random() * self.beacon_us) % self.beacon_us
+        jitter_us = _us(tm.beacon_jitter_s)
+        k = 0
+        while True:
+            t = phase_us + k * self.beacon_us
+            if jitter_us:
+                t += self._quantise(jitter.random() * jitter_us)
+            if t >= self.duration_us:
+                return
             self.beacon_due.setdefault(t, []).append(i)
             yield PhasedTimeout(env, t - env.now, BEACON)
             self._beacon(env, i)
-            t += self.beacon_us
+            k += 1
+
+    def _quantise(self, t_us: float) -> int:
+        """Round a time offset down to the plant step (beacons see the plant's state)."""
+        return int(t_us) // self.plant_us * self.plant_us
 
     # -- the work at each event ------------------------------------------------------------
 
@@ -267,9 +290,13 @@ class Simulation:
         u = float(cmd.u_mps2)
         plant.u_mps2[i] = u
         self.u_prev[i] = u
-        self.last_cmd[i] = cmd
         self.last_tick_us[i] = now_us
         self.history[i].append(v)
+        self.samples[i] = _readonly(np.fromiter(self.history[i], float, len(self.history[i])))
+        self.plan_arrays[i] = tuple(_readonly(np.concatenate(([s0], p))) for s0, p in
+                                    ((x, cmd.plan_x_m), (v, cmd.plan_v_mps), (a, cmd.plan_a_mps2)))
+        if self.pred_rows is not None:
+            self._record_predictions(now_us, k, i)
         rec = self.rec
         rec["x_m"][k, i] = x
         rec["v_mps"][k, i] = v
@@ -287,6 +314,23 @@ class Simulation:
         if self.miqp_dump is not None and i > 0:
             self.miqp_dump.offer(i, k, self.controllers[i])
 
+    def _record_predictions(self, now_us: int, k: int, i: int) -> None:
+        """Forecasts of every in-neighbor for steps 1..N, GP and shared plan (Fig. 3)."""
+        steps = np.arange(1, self.horizon + 1) * self.ts
+        for j in self.in_nb[i]:
+            pkt = self.tables[i].latest.get(j)
+            if pkt is None:
+                continue
+            plan = self.predictor.plan_speeds(pkt, now_us)[1:]
+            if pkt.has_gp:
+                mean, std = self.predictor.gp_forecast(
+                    pkt, (now_us - pkt.plan_t_us) / US_PER_S + steps)
+            else:
+                mean = std = np.full(self.horizon, np.nan)
+            src = int(self.rec_source[k, self.link_index[(j, i)]])
+            self.pred_rows.append((k, i, j, (now_us - pkt.t_gen_us) / US_PER_S, src, plan,
+                                   mean, std))
+
     def _fit_due(self, now_us: int) -> None:
         """Fit the GPs of every vehicle beaconing at this instant, in one batch."""
         due = self.beacon_due.pop(now_us, [])
@@ -299,7 +343,7 @@ class Simulation:
         g = self.sc.gp
         m = g.samples
         times = (np.arange(m, dtype=float) - (m - 1)) * self.ts
-        speeds = np.array([list(self.history[i]) for i in due])
+        speeds = np.stack([self.samples[i] for i in due])
         init = np.array([self.gp_params[i] for i in due], dtype=float)
         n_par = 3 if g.learn_signal else 2
         fit = self._gp_fitter(times, speeds, init[:, :n_par], mean=g.mean,
@@ -319,24 +363,15 @@ class Simulation:
         if self.gp_fitted_at[i] != now:
             self._fit_due(now)
         x, v, a = (float(c) for c in self.plant.state[i])
-        cmd = self.last_cmd[i]
         t_plan = self.last_tick_us[i]
-        if cmd is None:  # a beacon before the first tick (cannot happen with offset >= 0)
-            xs, vs, as_ = euler_rollout(x, v, a, np.zeros(self.horizon), self.ts,
-                                        self.sc.platoon.driveline_bandwidth_per_s)
-            cmd = Command(0.0, vs, as_, xs)
-        kx, kv, ka = self.rec["x_m"], self.rec["v_mps"], self.rec["a_mps2"]
-        k = t_plan // self.step_us
+        plan = self.plan_arrays[i]
         g = self.gp_params[i]
         pkt = Beacon(sender=i, seq=self.seq[i], t_gen_us=now, x_m=x, v_mps=v, a_mps2=a,
                      u_mps2=float(self.u_prev[i]),
-                     speed_samples_mps=tuple(self.history[i]), sample_period_s=self.ts,
+                     speed_samples_mps=self.samples[i], sample_period_s=self.ts,
                      gp_gamma_s=g[0], gp_noise_mps=g[1], gp_signal_mps=g[2],
-                     gp_mean=self.sc.gp.mean, plan_t_us=t_plan,
-                     plan_x_m=(float(kx[k, i]), *map(float, cmd.plan_x_m)),
-                     plan_v_mps=(float(kv[k, i]), *map(float, cmd.plan_v_mps)),
-                     plan_a_mps2=(float(ka[k, i]), *map(float, cmd.plan_a_mps2)),
-                     plan_step_s=self.ts)
+                     gp_mean=self.sc.gp.mean, plan_t_us=t_plan, plan_x_m=plan[0],
+                     plan_v_mps=plan[1], plan_a_mps2=plan[2], plan_step_s=self.ts)
         self.seq[i] += 1
         for link in self.out_links[i]:
             lat = link.transmit()
@@ -369,4 +404,5 @@ class Simulation:
             stale=np.array([t.stale for t in self.tables]),
             min_gap_m=self.plant.min_gap_m.copy(), collisions=self.plant.collisions.copy(),
             collision_time_s=self.plant.collision_time_s.copy(), gp_fits=self.gp_fits,
-            gp_failures=self.gp_failures, wall_time_s=wall, events=env.processed)
+            gp_failures=self.gp_failures, wall_time_s=wall, events=env.processed,
+            predictions=self.pred_rows)

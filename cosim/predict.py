@@ -11,8 +11,9 @@ For each in-neighbor j, from the newest packet received from j (generated at ``t
   no GP;
 * **timeout** (not fresh): the GP carried by the packet forecasts j's speed (mean and std) at
   the horizon times, and j's position integrates the mean speed from the packet's position (the
-  paper's double integral) (source ``gp``); without a GP the packet's speed is held and the
-  position dead-reckoned with it (source ``hold``).
+  paper's double integral; the GP's time origin is the sender's tick that took the last speed
+  sample, ``plan_t``, where its position is ``plan_x[0]``) (source ``gp``); without a GP the
+  packet's speed is held and the position dead-reckoned with it (source ``hold``).
 
 ``mode = "hold"`` skips the forecast and always holds the last packet's values (the linear
 baseline's default). In every case the belief's positions beyond ``k = 0`` follow the
@@ -100,7 +101,8 @@ class Predictor:
         return model
 
     def gp_forecast(self, pkt: Beacon, times_s: np.ndarray):
-        """GP mean and std of the sender's speed at ``times_s`` after generation."""
+        """GP mean and std of the sender's speed ``times_s`` after its last speed sample
+        (the tick ``pkt.plan_t_us``)."""
         return self.gp_model(pkt).predict(times_s)
 
     def plan_speeds(self, pkt: Beacon, now_us: int) -> np.ndarray:
@@ -132,8 +134,7 @@ class Predictor:
         missing = np.isnan(v)
         if missing.any():
             if pkt.has_gp:
-                times_s = j[missing] * self.step_s - (pkt.t_gen_us - pkt.plan_t_us) / US_PER_S
-                v[missing] = self.gp_forecast(pkt, times_s)[0]
+                v[missing] = self.gp_forecast(pkt, j[missing] * self.step_s)[0]
             else:
                 v[missing] = full_v[-1]
             a[missing] = _forward_difference(v, self.step_s)[missing]
@@ -149,9 +150,9 @@ class Predictor:
 
     def _gp(self, pkt: Beacon, age_us: int) -> Belief:
         model = self.gp_model(pkt)
-        q = age_us / US_PER_S + self._k * self.step_s
+        q = (age_us + pkt.t_gen_us - pkt.plan_t_us) / US_PER_S + self._k * self.step_s
         mean, std = model.predict(q)
-        x0 = float(model.position(pkt.x_m, q[:1])[0])
+        x0 = float(model.position(pkt.plan_x_m[0], q[:1])[0])
         x = self._euler_positions(x0, mean)
         a = _forward_difference(mean, self.step_s)
         return Belief.create(pkt.sender, "gp", age_us / US_PER_S, x, mean, std, a,

@@ -59,7 +59,10 @@ class RunResult:
 
     @classmethod
     def from_trace(cls, scenario: Scenario, trace: RunTrace) -> RunResult:
-        return cls(scenario, trace, compute_metrics(trace, scenario))
+        extra = {}
+        if trace.predictions is not None:
+            extra["predictions"] = prediction_table(trace, scenario)
+        return cls(scenario, trace, compute_metrics(trace, scenario), extra)
 
     # -- tables ----------------------------------------------------------------------------
 
@@ -161,6 +164,44 @@ class RunResult:
         os.replace(tmp, path)
         written.append(path)
         return written
+
+
+def prediction_table(trace: RunTrace, sc: Scenario) -> pd.DataFrame:
+    """Forecast vs truth per tick, receiver, sender and step 1..N (the paper's Fig. 3).
+
+    ``gp_mean_mps`` / ``gp_std_mps``: the GP carried by the receiver's newest packet from the
+    sender; ``plan_mps``: that packet's shared MPC plan shifted by its age (empty beyond the
+    plan); ``true_mps``: the sender's true speed at that step (empty past the end of the run);
+    ``source``: the belief the controller used at that tick (plan, gp or hold).
+    """
+    from .engine import SOURCE_CODES
+
+    rows = trace.predictions
+    n_steps = sc.controller.horizon_steps
+    cols = ["t_s", "receiver", "sender", "step", "age_s", "source", "gp_mean_mps",
+            "gp_std_mps", "plan_mps", "true_mps"]
+    if not rows:
+        return pd.DataFrame(columns=cols)
+    names = {v: k for k, v in SOURCE_CODES.items()}
+    k = np.array([r[0] for r in rows])
+    j = np.array([r[2] for r in rows])
+    steps = np.arange(1, n_steps + 1)
+    kk = k[:, None] + steps[None, :]
+    n_ticks = trace.v_mps.shape[0]
+    truth = np.where(kk < n_ticks, trace.v_mps[np.minimum(kk, n_ticks - 1), j[:, None]], np.nan)
+    m = len(rows)
+    return pd.DataFrame({
+        "t_s": np.repeat(trace.t_s[k], n_steps),
+        "receiver": np.repeat([r[1] for r in rows], n_steps),
+        "sender": np.repeat(j, n_steps),
+        "step": np.tile(steps, m),
+        "age_s": np.repeat([r[3] for r in rows], n_steps),
+        "source": np.repeat([names.get(r[4], "none") for r in rows], n_steps),
+        "gp_mean_mps": np.concatenate([r[6] for r in rows]),
+        "gp_std_mps": np.concatenate([r[7] for r in rows]),
+        "plan_mps": np.concatenate([r[5] for r in rows]),
+        "true_mps": truth.ravel(),
+    })
 
 
 def _atomic_csv(df: pd.DataFrame, path: Path) -> Path:

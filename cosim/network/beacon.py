@@ -28,9 +28,11 @@ class Beacon:
         Generation time (integer microseconds).
     x_m, v_mps, a_mps2, u_mps2 : float
         Sender's position, speed, acceleration and applied input at generation time.
-    speed_samples_mps : tuple of float
-        The sender's most recent speed samples, oldest first, the last at generation time,
-        ``sample_period_s`` apart.
+    speed_samples_mps : ndarray (read-only)
+        The sender's most recent speed samples, oldest first, ``sample_period_s`` apart; they
+        are the speeds measured at its control ticks, the last at ``plan_t_us`` (which is the
+        generation time unless beacons are offset from the ticks). The GP's time origin is
+        ``plan_t_us``.
     sample_period_s : float
         Spacing of the speed samples.
     gp_gamma_s, gp_noise_mps, gp_signal_mps : float
@@ -39,7 +41,7 @@ class Beacon:
         The GP's mean function ("centred", "zero" or "linear").
     plan_t_us : int
         Time of the control tick that computed the plan (its step k = 0).
-    plan_x_m, plan_v_mps, plan_a_mps2 : tuple of float
+    plan_x_m, plan_v_mps, plan_a_mps2 : ndarray (read-only), shape (N+1,)
         The sender's MPC plan: positions, speeds and accelerations at plan_t + k t_s,
         k = 0..N (k = 0 is the sender's state at that tick, k >= 1 its prediction).
     plan_step_s : float
@@ -53,16 +55,16 @@ class Beacon:
     v_mps: float
     a_mps2: float
     u_mps2: float
-    speed_samples_mps: tuple[float, ...]
+    speed_samples_mps: np.ndarray
     sample_period_s: float
     gp_gamma_s: float
     gp_noise_mps: float
     gp_signal_mps: float
     gp_mean: str
     plan_t_us: int
-    plan_x_m: tuple[float, ...]
-    plan_v_mps: tuple[float, ...]
-    plan_a_mps2: tuple[float, ...]
+    plan_x_m: np.ndarray
+    plan_v_mps: np.ndarray
+    plan_a_mps2: np.ndarray
     plan_step_s: float
 
     @property
