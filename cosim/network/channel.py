@@ -2,18 +2,50 @@
 
 Every directed link (sender -> receiver) owns its loss process and latency model and draws
 from its own keyed random streams (:func:`cosim.rng.stream` with kinds ``loss`` and
-``latency``, keyed by trial, sender and receiver). Each model consumes a fixed number of
-uniform draws per packet, so adding a link, a model or a vehicle never shifts another link's
-draws, and a packet is lost when its uniform draw falls below the loss probability: for one
-seed, the packets lost at a lower PER are a subset of those lost at a higher PER.
+``latency``, keyed by trial, sender and receiver).
 
-Loss models and latency models are registries keyed by the name used in the config.
+Loss models (``channel.model``), each a registry entry of :data:`LOSS_MODELS`:
+
+* ``bernoulli``: i.i.d. loss with probability ``per`` (the paper's channel);
+* ``gilbert_elliott``: a two-state (good/bad) Markov chain per link with transition
+  probabilities ``p_gb``, ``p_bg`` per packet and loss probabilities ``loss_good``,
+  ``loss_bad``; the first packet's state is drawn from the stationary distribution;
+* ``ipg_markov``: the C-V2X inter-packet-gap (IPG) chain (``cosim/data/cv2x_ipg_matrix.csv``
+  or ``ipg_matrix_csv``): row = current gap, column = next gap, in beacon slots; a gap of
+  ``g`` slots is ``g - 1`` lost packets followed by a delivered one. It is run packet by
+  packet as a chain on (previous gap, packets lost so far in the current gap), whose loss
+  probability is the hazard ``P(G > k + 1 | G > k, previous gap)``; the first packet's state
+  is drawn from that chain's stationary distribution;
+* ``distance``: i.i.d. loss whose PER is read from a PER-vs-distance table
+  (``distance_m``, ``distance_per``; linear in between, held beyond the ends) at the link's
+  distance (passed by the engine as ``make_link(..., distance_m=...)``, or the edge attribute
+  ``link_distance_m``).
+
+Latency models (``channel.latency_model``, :data:`LATENCY_MODELS`): ``constant``
+(``latency_s``), ``uniform`` on [``latency_min_s``, ``latency_max_s``], ``exponential``
+(``latency_shift_s`` + an exponential of mean ``latency_exp_mean_s``) and ``empirical``
+(inverse CDF of the samples in ``latency_csv``). Latencies are integer microseconds.
+
+Every key of :class:`~cosim.config.ChannelConfig` can be set per link as a topology edge
+attribute (``[[edge]] from = 0, to = 2, model = "gilbert_elliott", p_gb = 0.05``); unknown or
+malformed attributes are a :class:`~cosim.config.ConfigError` naming the edge and attribute.
+
+Common random numbers: every model consumes a fixed number of uniforms per packet
+(``draws_per_packet``) from the link's own streams whatever its state, and column 0 of the
+loss draws decides the loss (lost when below the loss probability). Adding a link, a model or
+a vehicle therefore never shifts another link's draws, and for one seed the packets lost at a
+lower PER are a subset of those lost at a higher PER. The draws are taken in blocks and each
+block's losses and latencies are computed at once, so :meth:`Link.transmit` is a list lookup.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import importlib.resources
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Protocol
 
@@ -25,23 +57,69 @@ __all__ = [
     "LossProcess",
     "LatencyModel",
     "BernoulliLoss",
+    "GilbertElliottLoss",
+    "IPGMarkovLoss",
     "ConstantLatency",
+    "UniformLatency",
+    "ExponentialLatency",
+    "EmpiricalLatency",
+    "LinkSpec",
     "LOSS_MODELS",
     "LATENCY_MODELS",
+    "LINK_ONLY_ATTRS",
     "Link",
     "US_PER_S",
+    "link_config",
+    "load_ipg_matrix",
+    "load_latency_samples",
+    "ipg_statistics",
+    "distance_per",
+    "make_link",
 ]
 
 US_PER_S = 1_000_000
 
+LINK_ONLY_ATTRS = ("link_distance_m",)
+"""Edge attributes that are not :class:`ChannelConfig` keys: ``link_distance_m`` (m), the
+link's distance for the ``distance`` model, overriding the one the engine passes."""
+
+_ROW_SUM_TOL = 0.01
+
+
+# --------------------------------------------------------------------------------------------
+# Interfaces
+# --------------------------------------------------------------------------------------------
+
 
 class LossProcess(Protocol):
-    """The loss process of one link. ``draws_per_packet`` uniforms are consumed per packet."""
+    """The loss process of one link (stateful; its state carries over from block to block)."""
 
     draws_per_packet: int
+    """Uniforms consumed per packet, whatever the state; column 0 decides the loss."""
 
-    def lost(self, u: np.ndarray) -> bool:
-        """Whether the next packet is lost, given its ``draws_per_packet`` uniform draws."""
+    def lost_block(self, u: np.ndarray) -> np.ndarray:
+        """Loss of the next ``len(u)`` packets.
+
+        Parameters
+        ----------
+        u : numpy.ndarray, shape (n_packets, draws_per_packet)
+            The packets' uniform draws in [0, 1).
+
+        Returns
+        -------
+        numpy.ndarray of bool, shape (n_packets,)
+            True where the packet is lost.
+        """
+        ...
+
+    @property
+    def stationary_per(self) -> float:
+        """Long-run fraction of packets lost (analytic)."""
+        ...
+
+    @property
+    def mean_burst_packets(self) -> float:
+        """Mean length of a run of consecutive losses, in packets (analytic)."""
         ...
 
 
@@ -50,61 +128,488 @@ class LatencyModel(Protocol):
 
     draws_per_packet: int
 
-    def latency_us(self, u: np.ndarray) -> int:
-        """Latency of the next delivered packet (integer microseconds)."""
+    def latency_block_us(self, u: np.ndarray) -> np.ndarray:
+        """Latencies (int64 microseconds) of the next ``len(u)`` packets from their draws
+        ``u`` (shape (n_packets, draws_per_packet))."""
         ...
+
+    @property
+    def mean_s(self) -> float:
+        """Mean latency (s), analytic (before rounding to microseconds)."""
+        ...
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSpec:
+    """What a model factory knows about its link.
+
+    Parameters
+    ----------
+    sender, receiver : int
+        The link's end points.
+    distance_m : float or None
+        The link's distance (m), if known.
+    edge_attrs : frozenset of str
+        The keys set on the topology edge (the others come from the global ``channel``).
+    """
+
+    sender: int
+    receiver: int
+    distance_m: float | None = None
+    edge_attrs: frozenset[str] = frozenset()
+
+    def name(self, attr: str) -> str:
+        """How an error message names ``attr``: the edge attribute or the global key."""
+        if attr in self.edge_attrs:
+            return f"topology edge {self.sender}->{self.receiver}: attribute '{attr}'"
+        return f"channel.{attr}"
+
+
+def _to_us(latency_s: np.ndarray) -> np.ndarray:
+    return np.rint(latency_s * US_PER_S).astype(np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# Loss processes
+# --------------------------------------------------------------------------------------------
 
 
 @dataclass(slots=True)
 class BernoulliLoss:
-    """i.i.d. loss with probability ``per`` (the paper's channel)."""
+    """i.i.d. loss with probability ``per`` (the paper's channel; also the distance model)."""
 
     per: float
     draws_per_packet: int = 1
 
-    def lost(self, u: np.ndarray) -> bool:
-        return bool(u[0] < self.per)
+    def lost_block(self, u: np.ndarray) -> np.ndarray:
+        return u[:, 0] < self.per
+
+    @property
+    def stationary_per(self) -> float:
+        return self.per
+
+    @property
+    def mean_burst_packets(self) -> float:
+        """Bursts are geometric: mean ``1 / (1 - per)``."""
+        return math.inf if self.per >= 1.0 else 1.0 / (1.0 - self.per)
+
+
+@dataclass(slots=True)
+class GilbertElliottLoss:
+    """Two-state Markov loss: good/bad states with their own loss probabilities.
+
+    Per packet ``n``: the state is updated first with draw ``u[n, 1]`` (packet 0: drawn from
+    the stationary distribution, ``P(bad) = p_gb / (p_gb + p_bg)``; later packets: bad ->
+    good when ``u < p_bg``, good -> bad when ``u < p_gb``), then the packet is lost when
+    ``u[n, 0]`` is below the state's loss probability.
+
+    Parameters
+    ----------
+    p_gb, p_bg : float
+        Transition probabilities per packet, good -> bad and bad -> good.
+    loss_good, loss_bad : float
+        Loss probabilities in the good and bad states.
+    """
+
+    p_gb: float
+    p_bg: float
+    loss_good: float
+    loss_bad: float
+    draws_per_packet: int = 2
+    _bad: bool | None = None
+
+    @property
+    def pi_bad(self) -> float:
+        """Stationary probability of the bad state."""
+        return self.p_gb / (self.p_gb + self.p_bg)
+
+    def lost_block(self, u: np.ndarray) -> np.ndarray:
+        us = u[:, 1]
+        to_bad = (us < self.p_gb).tolist()
+        to_good = (us < self.p_bg).tolist()
+        bad = self._bad
+        states = [False] * len(us)
+        start = 0
+        if bad is None:
+            bad = bool(us[0] < self.pi_bad)
+            states[0] = bad
+            start = 1
+        for i in range(start, len(states)):
+            bad = not to_good[i] if bad else to_bad[i]
+            states[i] = bad
+        self._bad = bad
+        return u[:, 0] < np.where(states, self.loss_bad, self.loss_good)
+
+    @property
+    def stationary_per(self) -> float:
+        pb = self.pi_bad
+        return (1.0 - pb) * self.loss_good + pb * self.loss_bad
+
+    @property
+    def mean_burst_packets(self) -> float:
+        """``P(lost) / P(lost, next delivered)`` of the stationary chain."""
+        pb = self.pi_bad
+        pi = ((1.0 - pb), pb)
+        loss = (self.loss_good, self.loss_bad)
+        trans = ((1.0 - self.p_gb, self.p_gb), (self.p_bg, 1.0 - self.p_bg))
+        ends = sum(pi[s] * loss[s] * sum(trans[s][t] * (1.0 - loss[t]) for t in (0, 1))
+                   for s in (0, 1))
+        per = self.stationary_per
+        return math.inf if ends <= 0.0 and per > 0.0 else (per / ends if ends else 1.0)
+
+
+class IPGMarkovLoss:
+    """The inter-packet-gap Markov chain, run packet by packet.
+
+    State: (previous gap ``g``, packets ``k`` lost so far in the current gap). The next packet
+    is lost with probability ``q[g, k] = P(G > k + 1 | G > k, g)`` (draw ``u[n, 0]``); a
+    delivery ends the current gap (of ``k + 1`` slots), which becomes the previous one. The
+    first packet's state is drawn with ``u[0, 1]`` from the stationary distribution of this
+    chain, ``w[g, k] ~ pi_g P(G > k | g)``; column 1 is unused afterwards.
+
+    Parameters
+    ----------
+    matrix : numpy.ndarray, shape (m, m)
+        Row-stochastic IPG transition matrix; entry ``[i, j]``: P(next gap = j + 1 slots |
+        current gap = i + 1 slots).
+    """
+
+    __slots__ = ("matrix", "draws_per_packet", "_q", "_init_cdf", "_g", "_k", "_stats")
+
+    def __init__(self, matrix: np.ndarray):
+        p = np.asarray(matrix, dtype=float)
+        m = len(p)
+        self.matrix = p
+        self.draws_per_packet = 2
+        # survival S[g, k] = P(G > k | g), k = 0..m (reverse sums: exact for trailing zeros)
+        surv = np.zeros((m, m + 1))
+        surv[:, :m] = np.cumsum(p[:, ::-1], axis=1)[:, ::-1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.where(surv[:, :-1] > 0.0, surv[:, 1:] / surv[:, :-1], 0.0)
+        self._q = np.clip(q, 0.0, 1.0).tolist()
+        self._stats = ipg_statistics(p)
+        w = self._stats["pi"][:, None] * surv[:, :-1]
+        self._init_cdf = np.cumsum(w.ravel()) / w.sum()
+        self._g = -1
+        self._k = 0
+
+    def lost_block(self, u: np.ndarray) -> np.ndarray:
+        ul = u[:, 0].tolist()
+        if self._g < 0:
+            idx = int(np.searchsorted(self._init_cdf, u[0, 1], side="right"))
+            idx = min(idx, len(self._init_cdf) - 1)
+            self._g, self._k = divmod(idx, len(self.matrix))
+        g, k, q = self._g, self._k, self._q
+        out = [False] * len(ul)
+        for i, x in enumerate(ul):
+            if x < q[g][k]:
+                out[i] = True
+                k += 1
+            else:
+                g, k = k, 0
+        self._g, self._k = g, k
+        return np.array(out, dtype=bool)
+
+    @property
+    def stationary_per(self) -> float:
+        """``1 - 1 / E[G]`` with ``G`` distributed as the stationary gap."""
+        return float(self._stats["per"])
+
+    @property
+    def mean_burst_packets(self) -> float:
+        """``(E[G] - 1) / P(G >= 2)``: a gap of ``g >= 2`` is a burst of ``g - 1``."""
+        return float(self._stats["mean_burst"])
+
+
+def ipg_statistics(matrix: np.ndarray) -> dict[str, Any]:
+    """Analytic statistics of an IPG transition matrix.
+
+    Parameters
+    ----------
+    matrix : numpy.ndarray, shape (m, m)
+        Row-stochastic; gaps of 1..m slots.
+
+    Returns
+    -------
+    dict
+        ``pi`` (stationary gap distribution, shape (m,)), ``mean_gap`` (E[G], slots),
+        ``per`` (``1 - 1/E[G]``), ``mean_burst`` (``(E[G] - 1) / P(G >= 2)``, packets; NaN
+        when no gap exceeds one slot) and ``max_burst`` (``m - 1``, packets).
+    """
+    p = np.asarray(matrix, dtype=float)
+    m = len(p)
+    a = p.T - np.eye(m)
+    a[-1] = 1.0
+    b = np.zeros(m)
+    b[-1] = 1.0
+    pi = np.linalg.solve(a, b)
+    gaps = np.arange(1, m + 1)
+    mean_gap = float(pi @ gaps)
+    p_burst = float(pi[1:].sum())
+    return {"pi": pi, "mean_gap": mean_gap, "per": 1.0 - 1.0 / mean_gap,
+            "mean_burst": (mean_gap - 1.0) / p_burst if p_burst > 0 else math.nan,
+            "max_burst": m - 1}
+
+
+def _read_rows(path: Path, what: str, key: str) -> list[list[str]]:
+    try:
+        text = path.read_text()
+    except (FileNotFoundError, IsADirectoryError):
+        raise ConfigError(f"{what}: no such file {str(path)!r}", key) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{what}: cannot read {str(path)!r}: {exc}", key) from None
+    rows = []
+    for line in text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            rows.append([c.strip() for c in line.split(",")])
+    return rows
+
+
+def _floats(cells: list[str]) -> list[float] | None:
+    try:
+        return [float(c) for c in cells]
+    except ValueError:
+        return None
+
+
+def load_ipg_matrix(path: str | Path | None = None, key: str = "channel.ipg_matrix_csv"
+                    ) -> np.ndarray:
+    """Read an IPG transition matrix.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        A CSV file laid out like the packaged one (``#`` comments, a header row
+        ``ipg,1,...,m``, then ``m`` rows ``g,p_g1,...,p_gm``), or a bare ``m x m`` numeric
+        matrix. Empty or None: the packaged C-V2X matrix (``cosim/data/cv2x_ipg_matrix.csv``).
+    key : str
+        How error messages name the setting.
+
+    Returns
+    -------
+    numpy.ndarray, shape (m, m)
+        The matrix, each row normalised to sum to 1 (rows must sum to 1 within 0.01).
+
+    Raises
+    ------
+    ConfigError
+        Missing file, non-numeric or negative entries, a non-square matrix, rows not summing
+        to 1, or a chain without a unique stationary distribution.
+    """
+    if path:
+        p = Path(path)
+        what = f"{key} = {str(path)!r}"
+    else:
+        p = Path(str(importlib.resources.files("cosim.data").joinpath("cv2x_ipg_matrix.csv")))
+        what = f"packaged IPG matrix {p}"
+    rows = _read_rows(p, key if path else what, key)
+    if rows and _floats(rows[0][:1]) is None:
+        rows = rows[1:]  # a header row (its first cell is not a number)
+    values = []
+    for i, r in enumerate(rows):
+        v = _floats(r)
+        if v is None:
+            raise ConfigError(f"{what}: row {i + 1} is not numeric: {','.join(r)!r}", key)
+        values.append(v)
+    m = len(values)
+    if m == 0:
+        raise ConfigError(f"{what}: no matrix rows", key)
+    if all(len(v) == m + 1 for v in values) and [v[0] for v in values] == list(range(1, m + 1)):
+        values = [v[1:] for v in values]  # a label column 1..m
+    if any(len(v) != m for v in values):
+        raise ConfigError(f"{what}: expected a square {m} x {m} matrix (optionally with a "
+                          "header row and a label column)", key)
+    mat = np.array(values, dtype=float)
+    if not np.all(np.isfinite(mat)) or np.any(mat < 0.0) or np.any(mat > 1.0):
+        raise ConfigError(f"{what}: entries must be probabilities in [0, 1]", key)
+    sums = mat.sum(axis=1)
+    bad = np.flatnonzero(np.abs(sums - 1.0) > _ROW_SUM_TOL)
+    if bad.size:
+        raise ConfigError(f"{what}: row {bad[0] + 1} sums to {sums[bad[0]]:.4f}; rows must "
+                          f"sum to 1 (within {_ROW_SUM_TOL})", key)
+    mat = mat / sums[:, None]
+    a = mat.T - np.eye(m)
+    if m > 1 and np.linalg.matrix_rank(a) < m - 1:
+        raise ConfigError(f"{what}: the chain has no unique stationary distribution (not "
+                          "irreducible)", key)
+    return mat
+
+
+def distance_per(cfg: ChannelConfig, distance_m: float) -> float:
+    """PER of the ``distance`` model at ``distance_m`` (m): the table ``cfg.distance_m`` ->
+    ``cfg.distance_per`` interpolated linearly, held beyond its ends."""
+    return float(np.interp(distance_m, cfg.distance_m, cfg.distance_per))
+
+
+# --------------------------------------------------------------------------------------------
+# Latency models
+# --------------------------------------------------------------------------------------------
 
 
 @dataclass(slots=True)
 class ConstantLatency:
-    """Every packet is delayed by the same ``latency_s``."""
+    """Every packet is delayed by the same ``latency_s`` (s)."""
 
     latency_s: float
     draws_per_packet: int = 0
 
-    def latency_us(self, u: np.ndarray) -> int:
-        return int(round(self.latency_s * US_PER_S))
+    def latency_block_us(self, u: np.ndarray) -> np.ndarray:
+        return np.full(len(u), int(round(self.latency_s * US_PER_S)), dtype=np.int64)
+
+    @property
+    def mean_s(self) -> float:
+        return self.latency_s
 
 
-def _bernoulli(cfg: ChannelConfig, attrs: Mapping[str, Any], key: str) -> BernoulliLoss:
-    per = attrs.get("per", cfg.per)
-    _check_prob(per, f"{key}.per")
-    return BernoulliLoss(float(per))
+@dataclass(slots=True)
+class UniformLatency:
+    """Latency uniform on [``min_s``, ``max_s``] (s)."""
+
+    min_s: float
+    max_s: float
+    draws_per_packet: int = 1
+
+    def latency_block_us(self, u: np.ndarray) -> np.ndarray:
+        return _to_us(self.min_s + (self.max_s - self.min_s) * u[:, 0])
+
+    @property
+    def mean_s(self) -> float:
+        return 0.5 * (self.min_s + self.max_s)
 
 
-def _constant(cfg: ChannelConfig, attrs: Mapping[str, Any], key: str) -> ConstantLatency:
-    lat = attrs.get("latency_s", cfg.latency_s)
-    if isinstance(lat, bool) or not isinstance(lat, int | float) or not 0.0 <= lat <= 10.0:
-        raise ConfigError(f"{key}.latency_s = {lat!r} is out of range; allowed: >= 0.0 and "
-                          "<= 10.0", f"{key}.latency_s")
-    return ConstantLatency(float(lat))
+@dataclass(slots=True)
+class ExponentialLatency:
+    """Shifted exponential latency: ``shift_s + Exp(mean exp_mean_s)`` (s), by inverse CDF."""
+
+    shift_s: float
+    exp_mean_s: float
+    draws_per_packet: int = 1
+
+    def latency_block_us(self, u: np.ndarray) -> np.ndarray:
+        return _to_us(self.shift_s - self.exp_mean_s * np.log1p(-u[:, 0]))
+
+    @property
+    def mean_s(self) -> float:
+        return self.shift_s + self.exp_mean_s
 
 
-def _check_prob(p: Any, key: str) -> None:
-    if isinstance(p, bool) or not isinstance(p, int | float) or not 0.0 <= p <= 1.0:
-        raise ConfigError(f"{key} = {p!r} is out of range; allowed: >= 0.0 and <= 1.0", key)
+class EmpiricalLatency:
+    """Latency resampled from recorded samples by the inverse of their empirical CDF.
+
+    Parameters
+    ----------
+    samples_s : array_like
+        Latency samples (s), each >= 0; packet latency is ``sorted(samples)[floor(u n)]``.
+    """
+
+    __slots__ = ("samples_s", "draws_per_packet", "_sorted_us")
+
+    def __init__(self, samples_s: np.ndarray):
+        self.samples_s = np.sort(np.asarray(samples_s, dtype=float))
+        self.draws_per_packet = 1
+        self._sorted_us = _to_us(self.samples_s)
+
+    def latency_block_us(self, u: np.ndarray) -> np.ndarray:
+        n = len(self._sorted_us)
+        idx = np.minimum((u[:, 0] * n).astype(np.int64), n - 1)
+        return self._sorted_us[idx]
+
+    @property
+    def mean_s(self) -> float:
+        return float(self.samples_s.mean())
 
 
-LOSS_MODELS: Mapping[str, Callable[..., LossProcess]] = MappingProxyType({
+def load_latency_samples(path: str | Path, key: str = "channel.latency_csv") -> np.ndarray:
+    """Read a one-column CSV of latencies in seconds (optional header row, ``#`` comments).
+
+    Raises
+    ------
+    ConfigError
+        Missing file, no samples, more than one column, non-numeric, negative, non-finite or
+        > 10 s values.
+    """
+    rows = _read_rows(Path(path), key, key)
+    what = f"{key} = {str(path)!r}"
+    if rows and _floats(rows[0][:1]) is None:
+        rows = rows[1:]  # a header row
+    out = np.empty(len(rows))
+    for i, r in enumerate(rows):
+        v = _floats(r)
+        if v is None or len(v) != 1:
+            raise ConfigError(f"{what}: line {i + 1} of the data: expected one latency in "
+                              f"seconds, got {','.join(r)!r}", key)
+        out[i] = v[0]
+    if not len(out):
+        raise ConfigError(f"{what}: no latency samples", key)
+    if not np.all(np.isfinite(out)) or np.any(out < 0.0) or np.any(out > 10.0):
+        raise ConfigError(f"{what}: latencies must be finite, >= 0 and <= 10 s", key)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Registries
+# --------------------------------------------------------------------------------------------
+
+
+def _bernoulli(cfg: ChannelConfig, spec: LinkSpec) -> BernoulliLoss:
+    return BernoulliLoss(cfg.per)
+
+
+def _gilbert_elliott(cfg: ChannelConfig, spec: LinkSpec) -> GilbertElliottLoss:
+    return GilbertElliottLoss(cfg.p_gb, cfg.p_bg, cfg.loss_good, cfg.loss_bad)
+
+
+def _ipg_markov(cfg: ChannelConfig, spec: LinkSpec) -> IPGMarkovLoss:
+    return IPGMarkovLoss(load_ipg_matrix(cfg.ipg_matrix_csv, spec.name("ipg_matrix_csv")))
+
+
+def _distance(cfg: ChannelConfig, spec: LinkSpec) -> BernoulliLoss:
+    if spec.distance_m is None:
+        where = spec.name("model")
+        raise ConfigError(f"{where}: the distance model needs the link's distance: the engine "
+                          "passes make_link(..., distance_m=...), or set the edge attribute "
+                          "link_distance_m", "channel.model")
+    return BernoulliLoss(distance_per(cfg, spec.distance_m))
+
+
+def _constant(cfg: ChannelConfig, spec: LinkSpec) -> ConstantLatency:
+    return ConstantLatency(cfg.latency_s)
+
+
+def _uniform(cfg: ChannelConfig, spec: LinkSpec) -> UniformLatency:
+    return UniformLatency(cfg.latency_min_s, cfg.latency_max_s)
+
+
+def _exponential(cfg: ChannelConfig, spec: LinkSpec) -> ExponentialLatency:
+    return ExponentialLatency(cfg.latency_shift_s, cfg.latency_exp_mean_s)
+
+
+def _empirical(cfg: ChannelConfig, spec: LinkSpec) -> EmpiricalLatency:
+    return EmpiricalLatency(load_latency_samples(cfg.latency_csv, spec.name("latency_csv")))
+
+
+LOSS_MODELS: Mapping[str, Callable[[ChannelConfig, LinkSpec], LossProcess]] = MappingProxyType({
     "bernoulli": _bernoulli,
+    "gilbert_elliott": _gilbert_elliott,
+    "ipg_markov": _ipg_markov,
+    "distance": _distance,
 })
-"""Loss-process factories by name: ``factory(channel_config, edge_attrs, key) -> process``."""
+"""Loss-process factories by name: ``factory(link_channel_config, link_spec) -> process``."""
 
-LATENCY_MODELS: Mapping[str, Callable[..., LatencyModel]] = MappingProxyType({
-    "constant": _constant,
-})
-"""Latency-model factories by name: ``factory(channel_config, edge_attrs, key) -> model``."""
+LATENCY_MODELS: Mapping[str, Callable[[ChannelConfig, LinkSpec], LatencyModel]] = \
+    MappingProxyType({
+        "constant": _constant,
+        "uniform": _uniform,
+        "exponential": _exponential,
+        "empirical": _empirical,
+    })
+"""Latency-model factories by name: ``factory(link_channel_config, link_spec) -> model``."""
+
+
+# --------------------------------------------------------------------------------------------
+# Links
+# --------------------------------------------------------------------------------------------
 
 
 class Link:
@@ -123,61 +628,140 @@ class Link:
     block : int
         Draws are taken from the streams in blocks of this many packets (the sequence of draws
         does not depend on the block size).
+    distance_m : float, optional
+        The link's distance (m), when known (informative).
     """
 
-    __slots__ = ("sender", "receiver", "loss", "latency", "_loss_rng", "_lat_rng", "_block",
-                 "_u_loss", "_u_lat", "_i", "sent", "lost")
+    __slots__ = ("sender", "receiver", "loss", "latency", "distance_m", "_loss_rng",
+                 "_lat_rng", "_block", "_lost_blk", "_lat_blk", "_n", "_i", "sent", "lost")
 
     def __init__(self, sender: int, receiver: int, loss: LossProcess, latency: LatencyModel,
                  loss_rng: np.random.Generator, latency_rng: np.random.Generator,
-                 block: int = 1024):
+                 block: int = 1024, distance_m: float | None = None):
         self.sender = sender
         self.receiver = receiver
         self.loss = loss
         self.latency = latency
+        self.distance_m = distance_m
         self._loss_rng = loss_rng
         self._lat_rng = latency_rng
-        self._block = block
-        self._u_loss = np.empty((0, loss.draws_per_packet))
-        self._u_lat = np.empty((0, latency.draws_per_packet))
+        self._block = int(block)
+        self._lost_blk: list[bool] = []
+        self._lat_blk: list[int] = []
+        self._n = 0
         self._i = 0
         self.sent = 0
         self.lost = 0
 
     def _refill(self) -> None:
-        self._u_loss = self._loss_rng.random((self._block, self.loss.draws_per_packet))
-        self._u_lat = self._lat_rng.random((self._block, self.latency.draws_per_packet))
+        b = self._block
+        self._lost_blk = self.loss.lost_block(
+            self._loss_rng.random((b, self.loss.draws_per_packet))).tolist()
+        self._lat_blk = self.latency.latency_block_us(
+            self._lat_rng.random((b, self.latency.draws_per_packet))).tolist()
+        self._n = b
         self._i = 0
 
     def transmit(self) -> int | None:
-        """Send the next packet: its latency in microseconds, or ``None`` if it is lost.
+        """Send the next packet: its latency in integer microseconds, or ``None`` if lost.
 
         Every packet consumes its draws whether it is lost or not.
         """
-        if self._i >= len(self._u_loss):
-            self._refill()
         i = self._i
-        self._i += 1
+        if i >= self._n:
+            self._refill()
+            i = 0
+        self._i = i + 1
         self.sent += 1
-        lat = self.latency.latency_us(self._u_lat[i])
-        if self.loss.lost(self._u_loss[i]):
+        if self._lost_blk[i]:
             self.lost += 1
             return None
-        return lat
+        return self._lat_blk[i]
+
+
+def link_config(cfg: ChannelConfig, sender: int, receiver: int, attrs: Mapping[str, Any]
+                ) -> tuple[ChannelConfig, float | None]:
+    """The channel config of one link: ``cfg`` with the edge's attributes applied.
+
+    Parameters
+    ----------
+    cfg : ChannelConfig
+        The scenario's channel section.
+    sender, receiver : int
+        The edge.
+    attrs : Mapping
+        The edge's attributes: any :class:`ChannelConfig` key, or ``link_distance_m``.
+
+    Returns
+    -------
+    (ChannelConfig, float or None)
+        The validated per-link config and the ``link_distance_m`` attribute (m), if given.
+
+    Raises
+    ------
+    ConfigError
+        Naming the edge and the attribute, for an unknown or malformed attribute.
+    """
+    where = f"topology edge {sender}->{receiver}"
+    if not attrs:
+        return cfg, None
+    known = tuple(f.name for f in dataclasses.fields(cfg))
+    values = dict(attrs)
+    for name in values:
+        if name not in known and name not in LINK_ONLY_ATTRS:
+            raise ConfigError(f"{where}: unknown attribute {name!r}; allowed: "
+                              f"{', '.join(known + LINK_ONLY_ATTRS)}", f"{where}.{name}")
+    dist = values.pop("link_distance_m", None)
+    if dist is not None and (isinstance(dist, bool) or not isinstance(dist, int | float)
+                             or not math.isfinite(dist) or not 0.0 <= dist <= 1e5):
+        raise ConfigError(f"{where}: attribute 'link_distance_m' = {dist!r} is out of range; "
+                          "allowed: a number >= 0.0 and <= 100000.0 (m)",
+                          f"{where}.link_distance_m")
+    if not values:
+        return cfg, None if dist is None else float(dist)
+    try:
+        eff = dataclasses.replace(cfg, **values)
+    except ConfigError as exc:
+        attr = (exc.key or "").removeprefix("channel.")
+        msg = str(exc).replace("channel.", "")
+        raise ConfigError(f"{where}: attribute {msg}", f"{where}.{attr}") from None
+    return eff, None if dist is None else float(dist)
 
 
 def make_link(cfg: ChannelConfig, sender: int, receiver: int, attrs: Mapping[str, Any],
-              loss_rng: np.random.Generator, latency_rng: np.random.Generator) -> Link:
-    """Build the link ``sender -> receiver`` from the channel config and its edge attributes."""
-    key = f"topology edge {sender}->{receiver}" if attrs else "channel"
-    model = attrs.get("model", cfg.model)
-    if model not in LOSS_MODELS:
-        raise ConfigError(f"{key}: unknown loss model {model!r}; known: "
-                          f"{', '.join(LOSS_MODELS)}", "channel.model")
-    lat_name = attrs.get("latency_model", getattr(cfg, "latency_model", "constant"))
-    if lat_name not in LATENCY_MODELS:
-        raise ConfigError(f"{key}: unknown latency model {lat_name!r}; known: "
-                          f"{', '.join(LATENCY_MODELS)}", "channel.latency_model")
-    loss = LOSS_MODELS[model](cfg, attrs, key)
-    latency = LATENCY_MODELS[lat_name](cfg, attrs, key)
-    return Link(sender, receiver, loss, latency, loss_rng, latency_rng)
+              loss_rng: np.random.Generator, latency_rng: np.random.Generator, *,
+              distance_m: float | None = None, block: int = 1024) -> Link:
+    """Build the link ``sender -> receiver`` from the channel config and its edge attributes.
+
+    Parameters
+    ----------
+    cfg : ChannelConfig
+        The scenario's channel section (global defaults of every link).
+    sender, receiver : int
+        The link's end points.
+    attrs : Mapping
+        The topology edge's attributes (per-link overrides of ``cfg`` keys, and
+        ``link_distance_m``).
+    loss_rng, latency_rng : numpy.random.Generator
+        The link's keyed ``loss`` and ``latency`` streams.
+    distance_m : float, optional
+        The link's nominal distance (m): ``|x_s(0) - x_r(0)|``, i.e. ``|s - r|`` times the
+        equilibrium spacing. Required by the ``distance`` model unless the edge sets
+        ``link_distance_m`` (which takes precedence).
+    block : int
+        Packets per block of draws.
+
+    Raises
+    ------
+    ConfigError
+        Unknown or malformed edge attributes, an unreadable model file, or the distance model
+        without a distance.
+    """
+    eff, link_distance = link_config(cfg, sender, receiver, attrs)
+    dist = link_distance if link_distance is not None else distance_m
+    spec = LinkSpec(sender, receiver, None if dist is None else float(dist),
+                    frozenset(attrs))
+    loss = LOSS_MODELS[eff.model](eff, spec)
+    latency = LATENCY_MODELS[eff.latency_model](eff, spec)
+    return Link(sender, receiver, loss, latency, loss_rng, latency_rng, block=block,
+                distance_m=spec.distance_m)
