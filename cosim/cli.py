@@ -50,12 +50,16 @@ def _cmd_run(args) -> int:
     written = result.write(out)
     if not args.quiet:
         t = result.trace
+        ch = sc.channel
+        loss = f"PER {ch.per:g}" if ch.model == "bernoulli" else f"loss model {ch.model}"
+        lat = (f"latency {ch.latency_s:g} s" if ch.latency_model == "constant"
+               else f"latency model {ch.latency_model}")
         print(f"cosim run: {sc.platoon.n_vehicles} vehicles, {sc.duration_s:g} s, "
-              f"topology {sc.topology.name} (r = {sc.topology.r}), PER {sc.channel.per:g}, "
-              f"latency {sc.channel.latency_s:g} s, controller {sc.controller.name}, "
-              f"seed {sc.seed}")
+              f"topology {sc.topology.name} (r = {sc.topology.r}), {loss}, {lat}, "
+              f"controller {sc.controller.name}, seed {sc.seed}, trial {sc.trial}")
         print(result.summary())
-        print(f"wall time {t.wall_time_s:.2f} s, {t.events} SimPy events; wrote "
+        print(f"delivery ratio {result.metric('delivery_ratio'):.3f}; wall time "
+              f"{t.wall_time_s:.2f} s, {t.events} SimPy events; wrote "
               + ", ".join(p.name for p in written) + f" to {out}")
         if dump is not None:
             print(f"dumped {dump.count} MIQP instances to {args.dump_miqp}")

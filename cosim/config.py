@@ -12,6 +12,7 @@ against the schema, unknown keys are errors that name the key and what is allowe
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -85,9 +86,13 @@ def _fmt(x: float) -> str:
     return repr(x) if isinstance(x, float) else str(x)
 
 
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
 def _field_type(cls: type, f: dataclasses.Field) -> Any:
-    hints = typing.get_type_hints(cls)
-    return hints[f.name]
+    return _type_hints(cls)[f.name]
 
 
 def _check_value(key: str, value: Any, typ: Any, meta: Mapping[str, Any]) -> Any:
@@ -600,11 +605,13 @@ Scenario = _kw(Scenario, "")
 
 def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
     """Resolve the file-valued keys of a scenario file relative to the file's folder."""
-    leader = data.get("leader")
-    if isinstance(leader, dict) and isinstance(leader.get("trace_csv"), str):
-        p = leader["trace_csv"]
-        if p and not Path(p).is_absolute():
-            leader["trace_csv"] = str(base / p)
+    for section_name, key in (("leader", "trace_csv"), ("channel", "ipg_matrix_csv"),
+                              ("channel", "latency_csv")):
+        sec = data.get(section_name)
+        if isinstance(sec, dict) and isinstance(sec.get(key), str):
+            p = sec[key]
+            if p and not Path(p).is_absolute():
+                sec[key] = str(base / p)
     topo = data.get("topology")
     if isinstance(topo, dict) and isinstance(topo.get("name"), str):
         p = topo["name"]

@@ -165,7 +165,8 @@ class Simulation:
             attrs = self.graph.edges[s, r]
             link = make_link(sc.channel, s, r, attrs,
                              rng.stream(sc.seed, sc.trial, "loss", s, r),
-                             rng.stream(sc.seed, sc.trial, "latency", s, r))
+                             rng.stream(sc.seed, sc.trial, "latency", s, r),
+                             distance_m=float(abs(x0[s] - x0[r])))
             self.links.append(link)
             self.out_links[s].append(link)
         self.link_index = {(lk.sender, lk.receiver): i for i, lk in enumerate(self.links)}
@@ -173,7 +174,10 @@ class Simulation:
 
         fresh = sc.prediction.fresh_age_s
         if fresh == -1.0:
-            fresh = tm.beacon_period_s + tm.beacon_offset_s + sc.channel.latency_s
+            # the newest packet one can expect is at most one beacon period (plus jitter) old
+            # when it arrives; allow the largest link's 95th-percentile latency on top
+            worst = max((lk.latency.p95_s for lk in self.links), default=0.0)
+            fresh = tm.beacon_period_s + tm.beacon_jitter_s + worst
         self.predictor = Predictor(self.horizon, self.ts, fresh)
 
         # per-vehicle state

@@ -8,6 +8,8 @@ Files written by :meth:`RunResult.write`:
 * ``packets.csv``: one row per packet per link: ``t_send_s, sender, receiver, seq, delivered,
   latency_s, t_recv_s`` (latency and receive time empty when lost);
 * ``metrics.csv``: long format ``vehicle, metric, value`` (vehicle ``all`` = platoon totals);
+* ``links.csv``: one row per directed link: delivery ratio, loss bursts, stale arrivals,
+  latency and age-of-information statistics (:func:`cosim.linkstats.link_stats`);
 * ``predictions.csv`` (with ``output.predictions = true``): forecast vs truth per step;
 * ``manifest.json``: resolved config, config hash, seed, versions, wall time.
 
@@ -103,6 +105,13 @@ class RunResult:
             "t_recv_s": (t_send + lat) / US_PER_S,
         })
 
+    @property
+    def links(self) -> pd.DataFrame:
+        """One row per directed link (delivery, bursts, latency, age of information)."""
+        from .linkstats import link_stats
+
+        return link_stats(self.trace)
+
     def metric(self, name: str, vehicle: int | str = "all") -> float:
         """One metric's value."""
         m = self.metrics
@@ -148,6 +157,7 @@ class RunResult:
         if self.scenario.output.packets:
             out["packets"] = self.packets
         out["metrics"] = self.metrics
+        out["links"] = self.links
         out.update(self.extra_tables)
         return out
 

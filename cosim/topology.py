@@ -241,6 +241,9 @@ def _read_toml(path: Path, n: int, cfg: TopologyConfig) -> nx.DiGraph:
         if not isinstance(e, dict) or "from" not in e or "to" not in e:
             raise ConfigError(f"{path}: edge #{i + 1} needs 'from' and 'to'", KEY)
         attrs = {k: v for k, v in e.items() if k not in ("from", "to")}
+        for k, v in attrs.items():  # per-link model files resolve against this file
+            if k.endswith("_csv") and isinstance(v, str) and v and not Path(v).is_absolute():
+                attrs[k] = str(path.parent / v)
         for k, v in (("from", e["from"]), ("to", e["to"])):
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ConfigError(f"{path}: edge #{i + 1}: '{k}' must be a vehicle id, got "

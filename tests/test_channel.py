@@ -211,8 +211,6 @@ def test_distance_model_needs_a_distance():
         _link(model="distance")
 
 
-@pytest.mark.xfail(raises=ConfigError, strict=False,
-                   reason="engine.py must pass make_link(..., distance_m=|x0[s] - x0[r]|)")
 def test_distance_model_in_a_run():
     sc = _sim(duration_s=30.0, **{"channel.model": "distance", "topology.r": 3})
     st = link_stats(cosim.run(sc).trace)

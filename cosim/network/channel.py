@@ -461,6 +461,11 @@ class ConstantLatency:
     def mean_s(self) -> float:
         return self.latency_s
 
+    @property
+    def p95_s(self) -> float:
+        """95th percentile (s): the default freshness allowance for this link."""
+        return self.latency_s
+
 
 @dataclass(slots=True)
 class UniformLatency:
@@ -477,6 +482,10 @@ class UniformLatency:
     def mean_s(self) -> float:
         return 0.5 * (self.min_s + self.max_s)
 
+    @property
+    def p95_s(self) -> float:
+        return self.min_s + 0.95 * (self.max_s - self.min_s)
+
 
 @dataclass(slots=True)
 class ExponentialLatency:
@@ -492,6 +501,10 @@ class ExponentialLatency:
     @property
     def mean_s(self) -> float:
         return self.shift_s + self.exp_mean_s
+
+    @property
+    def p95_s(self) -> float:
+        return self.shift_s + self.exp_mean_s * float(np.log(20.0))
 
 
 class EmpiricalLatency:
@@ -518,6 +531,10 @@ class EmpiricalLatency:
     @property
     def mean_s(self) -> float:
         return float(self.samples_s.mean())
+
+    @property
+    def p95_s(self) -> float:
+        return float(np.quantile(self.samples_s, 0.95))
 
 
 def load_latency_samples(path: str | Path, key: str = "channel.latency_csv") -> np.ndarray:
