@@ -1,0 +1,19 @@
+"""Cross-checks of cosim against independent simulators.
+
+:mod:`cosim.crosscheck.sumo` runs the linear baseline's scenario in SUMO with Plexe's PLOEG
+controller (``carFollowModel="CC"``) and compares the two. It needs the optional ``sumo`` extra
+(``libsumo`` and ``eclipse-sumo``); importing this package does not import them.
+"""
+
+from __future__ import annotations
+
+__all__ = ["compare", "run_sumo_ploeg"]
+
+
+def __getattr__(name: str):
+    # Lazy re-exports: ``cosim.crosscheck`` stays importable without libsumo.
+    if name in __all__:
+        from . import sumo
+
+        return getattr(sumo, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
