@@ -13,10 +13,12 @@ For each in-neighbor j, from the newest packet received from j (generated at ``t
   the horizon times, and j's position integrates the mean speed from the packet's position (the
   paper's double integral; the GP's time origin is the sender's tick that took the last speed
   sample, ``plan_t``, where its position is ``plan_x[0]``) (source ``gp``); without a GP the
-  packet's speed is held and the position dead-reckoned with it (source ``hold``).
+  packet is held (source ``hold``, below).
 
-``mode = "hold"`` skips the forecast and always holds the last packet's values (the linear
-baseline's default). In every case the belief's positions beyond ``k = 0`` follow the
+``mode = "hold"`` skips the forecast and always holds the last packet (the linear baseline's
+default): its acceleration is held and its speed and position are dead-reckoned over the
+packet's age with that acceleration (speed clamped at 0); over the horizon the belief keeps the
+speed of now. In every case the belief's positions beyond ``k = 0`` follow the
 controllers' forward-Euler model of the believed speeds (``x[k+1] = x[k] + t_s v[k]``).
 
 At t = 0 every receiver holds a packet generated one beacon period earlier with the initial
@@ -120,10 +122,21 @@ class Predictor:
         return x
 
     def _hold(self, pkt: Beacon, age_us: int) -> Belief:
-        v = np.full(self.n + 1, pkt.v_mps)
-        x = self._euler_positions(pkt.x_m + pkt.v_mps * age_us / US_PER_S, v)
-        return Belief.create(pkt.sender, "hold", age_us / US_PER_S, x, v, np.zeros(self.n + 1),
-                             np.full(self.n + 1, pkt.a_mps2), pkt.u_mps2)
+        # constant-acceleration dead reckoning of the last packet over its age (speed clamped
+        # at 0): holding the speed itself would hand the controller a speed one beacon period
+        # old even with ideal communication
+        age_s = age_us / US_PER_S
+        a = pkt.a_mps2
+        v_now = pkt.v_mps + a * age_s
+        if v_now >= 0.0:
+            x_now = pkt.x_m + pkt.v_mps * age_s + 0.5 * a * age_s * age_s
+        else:  # stopped during the age
+            x_now = pkt.x_m + (0.5 * pkt.v_mps * pkt.v_mps / -a if a < 0.0 else 0.0)
+            v_now = 0.0
+        v = np.full(self.n + 1, v_now)
+        x = self._euler_positions(x_now, v)
+        return Belief.create(pkt.sender, "hold", age_s, x, v, np.zeros(self.n + 1),
+                             np.full(self.n + 1, a), pkt.u_mps2)
 
     def _plan(self, pkt: Beacon, age_us: int) -> Belief:
         full_v = np.asarray(pkt.plan_v_mps)

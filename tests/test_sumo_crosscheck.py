@@ -90,10 +90,11 @@ def test_sumo_matches_the_plexe_replica_at_10_ms(runs):
 
 
 def test_replica_reproduces_cosim(runs):
-    # Documents the report's explanation: cosim = PLOEG on the previous tick's packet. If the
-    # baseline's information changes (e.g. v_p extrapolated), update the replica and the report.
+    # Documents the report's explanation: cosim = PLOEG on the previous tick's packet, dead-
+    # reckoned with its acceleration. If the baseline's information changes, update the
+    # replica and the report.
     sc, _, ours, _ = runs
-    ref = xs.ploeg_reference(sc, ours, information="packet", plant="exact")
+    ref = xs.ploeg_reference(sc, ours, information="packet_extrapolated", plant="exact")
     assert xs.compare(ours, ref)["all"]["max_abs_dv_mps"] < 1e-9
 
 
@@ -110,8 +111,10 @@ def test_cosim_agrees_with_sumo_within_the_measured_bounds(runs):
     sc, _, ours, sumo = runs
     cmp = xs.compare(ours, sumo)
     for i in range(1, sc.platoon.n_vehicles):
-        assert cmp[i]["rms_dv_mps"] < 0.075 + 0.156 * i, (i, cmp[i])
-        assert abs(cmp[i]["dmin_gap_m"]) < 1.3, (i, cmp[i])
+        # measured: RMS dv 0.013 (vehicle 1) .. 0.081 m/s (vehicle 9), min gaps 5-6 cm apart
+        assert cmp[i]["rms_dv_mps"] < 0.02 + 0.01 * i, (i, cmp[i])
+        assert cmp[i]["max_abs_dv_mps"] < 0.3, (i, cmp[i])
+        assert abs(cmp[i]["dmin_gap_m"]) < 0.1, (i, cmp[i])
     assert cmp["all"]["min_gap_sumo_m"] > 0.0 and cmp["all"]["min_gap_ours_m"] > 0.0
 
 

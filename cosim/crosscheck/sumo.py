@@ -444,13 +444,15 @@ def ploeg_reference(scenario: Scenario, ours: pd.DataFrame, *, information: str 
     ours : DataFrame
         Our timeseries; its leader trajectory is imposed.
     information : {"packet", "radar", "packet_gap", "packet_speed", "packet_extrapolated"}
-        What the follower knows of its predecessor at tick k. ``"packet"`` is cosim's ideal
-        communication: the packet that left right after tick k - 1 (speed v(k-1) held,
-        position x(k-1) + t_s v(k-1)); ``"radar"`` is Plexe's: the true gap and speed now.
-        ``"packet_gap"``: the packet's position with the radar's speed; ``"packet_speed"``:
-        the radar's gap with the packet's held speed; ``"packet_extrapolated"``: the packet
+        What the follower knows of its predecessor at tick k. ``"packet_extrapolated"`` is
+        cosim's ideal communication: the packet that left right after tick k - 1,
         extrapolated with its acceleration (v(k-1) + t_s a(k-1), x(k-1) + t_s v(k-1) +
-        t_s^2 a(k-1) / 2). The predecessor's input is its previous one, u(k-1), in all cases.
+        t_s^2 a(k-1) / 2, clamped at a stop); ``"packet"``: that packet's speed held and its
+        position x(k-1) + t_s v(k-1) (cosim before the hold belief dead-reckoned the speed);
+        ``"radar"`` is Plexe's: the true gap and speed now. ``"packet_gap"``: the held
+        packet's position with the radar's speed; ``"packet_speed"``: the radar's gap with the
+        packet's held speed. The predecessor's input is its previous one, u(k-1), in all
+        cases.
     plant : {"exact", "folm"}
         ``"exact"``: cosim's truth (exact lag, :class:`cosim.vehicle.Plant`), PLOEG at the
         control period. ``"folm"``: SUMO's CC model, PLOEG and the first-order lag model
@@ -510,9 +512,12 @@ def _reference_exact(sc: Scenario, ours: pd.DataFrame, p: dict[str, float], info
     for k in range(k_ticks):
         x, v, a = (plant.state[:, c].copy() for c in range(3))
         held_x, held_v = pkt_x + ts * pkt_v, pkt_v
-        if information == "packet_extrapolated":
-            held_x = held_x + 0.5 * ts * ts * pkt_a
-            held_v = np.maximum(0.0, pkt_v + ts * pkt_a)
+        if information == "packet_extrapolated":  # cosim's hold belief (cosim/predict.py)
+            v_now = pkt_v + ts * pkt_a
+            stops = v_now < 0.0
+            held_x = np.where(stops, pkt_x + np.where(pkt_a < 0.0, 0.5 * pkt_v ** 2 / np.where(
+                pkt_a < 0.0, -pkt_a, 1.0), 0.0), held_x + 0.5 * ts * ts * pkt_a)
+            held_v = np.maximum(0.0, v_now)
         xp = x if information in ("radar", "packet_speed") else held_x
         vp = v if information in ("radar", "packet_gap") else held_v
         u_new = np.empty(n)
@@ -663,12 +668,12 @@ def decomposition(sc: Scenario, ours: pd.DataFrame,
         return ploeg_reference(sc, ours, **kw)
 
     runs = {"cosim": ours,
-            "replica: packet, exact": ref(information="packet", plant="exact"),
+            "replica: packet extrapolated": ref(information="packet_extrapolated",
+                                                plant="exact"),
+            "replica: packet held": ref(information="packet", plant="exact"),
             "replica: radar gap, packet v_p": ref(information="packet_speed", plant="exact"),
             "replica: packet gap, radar v_p": ref(information="packet_gap", plant="exact"),
             "replica: radar, exact": ref(information="radar", plant="exact"),
-            "replica: packet extrapolated": ref(information="packet_extrapolated",
-                                                plant="exact"),
             "replica: radar, exact, standstill floor": ref(information="radar", plant="exact",
                                                            standstill_floor=True)}
     for dt, df in sorted(sumo.items(), reverse=True):
@@ -676,12 +681,13 @@ def decomposition(sc: Scenario, ours: pd.DataFrame,
                                                           step_s=dt)
         runs[f"SUMO {dt:g} s"] = df
     pairs = [
-        ("replica: packet, exact", "cosim", "the replica reproduces cosim"),
-        ("replica: radar gap, packet v_p", "cosim", "dead-reckoned packet position vs radar gap"),
-        ("replica: packet gap, radar v_p", "cosim", "v_p held from the previous tick vs radar"),
+        ("replica: packet extrapolated", "cosim", "the replica reproduces cosim"),
+        ("replica: packet held", "replica: radar gap, packet v_p",
+         "dead-reckoned packet position vs radar gap (speed held)"),
+        ("replica: packet held", "replica: packet gap, radar v_p",
+         "v_p held from the previous tick vs radar"),
+        ("replica: packet held", "cosim", "holding v_p instead of extrapolating it"),
         ("replica: radar, exact", "cosim", "all of cosim's information timing"),
-        ("replica: packet extrapolated", "replica: radar, exact",
-         "packet extrapolated with its acceleration vs radar"),
         ("replica: radar, exact, standstill floor", "replica: radar, exact",
          "Plexe's floor u >= -v/TS at a standstill"),
     ]
@@ -774,7 +780,7 @@ def write_report(path: str | Path, *, command: str, scenario: Scenario,
         "",
         "The *replicas* are numpy re-implementations (`ploeg_reference`) that change one "
         "ingredient at a time: the information the follower has of its predecessor "
-        "(`packet`: cosim's, the packet that left after the previous tick; `radar`: "
+        "(`packet`: the packet that left after the previous tick, its speed held or, as cosim does, extrapolated; `radar`: "
         "Plexe's, the true gap and v_p now), and the plant (cosim's exact lag at 10 Hz, or "
         "SUMO's lag model at SUMO's step). Each row: worst follower's RMS and max speed "
         "difference, difference of the platoon's minimum gap, worst gap difference.",
@@ -802,17 +808,17 @@ _EXPLANATION = (
     "as u_p. With the same information and plant the replicas reproduce cosim to 1e-15 m/s "
     "and SUMO to 3e-5 m/s or better (the residue is the 6-significant-digit printing of "
     "`ccsa`).",
-    "* **Information timing: almost all of the difference.** Plexe's PLOEG reads the gap and "
-    "v_p from SUMO's radar at the start of the step (as Ploeg et al. 2011 measure them "
-    "on board); only u_p is communicated. cosim's ideal communication gives the follower at "
-    "tick k the packet that left after tick k-1 (the engine's documented ordering: beacons "
-    "leave after the ticks): the position is dead-reckoned, x_p(k-1) + t_s v_p(k-1), "
-    "which is harmless (row 'radar gap, packet v_p'), but v_p(k-1) is held. While braking at "
-    "4 m/s^2 that v_p is 0.4 m/s too high, so e' is biased by +0.4 m/s and Ploeg's u settles "
-    "kd x 0.4 = 0.28 m/s^2 above the predecessor's: each follower brakes later and closes "
-    "in, and the lag adds up along the string (RMS dv grows ~0.12 m/s per vehicle). "
-    "Extrapolating the packet with its own acceleration (v_p + t_s a_p) removes it (row "
-    "'packet extrapolated').",
+    "* **Information timing.** Plexe's PLOEG reads the gap and v_p from SUMO's radar at the "
+    "start of the step (as Ploeg et al. 2011 measure them on board); only u_p is "
+    "communicated. cosim's ideal communication gives the follower at tick k the packet that "
+    "left after tick k-1 (the engine's documented ordering: beacons leave after the ticks), "
+    "dead-reckoned over its age with its own acceleration (`cosim/predict.py`, the `hold` "
+    "belief). Holding the packet's speed instead (what the baseline did first, row 'holding "
+    "v_p') hands the controller a v_p 0.4 m/s too high while braking at 4 m/s^2: Ploeg's u "
+    "then settles kd x 0.4 = 0.28 m/s^2 above the predecessor's, each follower brakes later "
+    "and the error adds up along the string (platoon minimum gap 0.84 m instead of 1.98 m). "
+    "With the dead reckoning the remaining information difference is small (row 'all of "
+    "cosim's information timing').",
     "* **Lag model.** SUMO's first-order lag model is an implicit-Euler step "
     "a(n+1) = alpha u(n+1) + (1 - alpha) a(n), alpha = TS/(tau + TS) (0.5 at 0.1 s, against "
     "1 - exp(-1) = 0.632 for the exact end-of-step value), in which the new input acts in "
@@ -834,19 +840,14 @@ _EXPLANATION = (
     "* **Standstill distance.** Plexe hard-codes 2 m; `run_sumo_ploeg` refuses other "
     "values of `platoon.standstill_m`.",
     "",
-    "### Suspected discrepancy in the baseline (not changed here)",
+    "### Resolved discrepancy",
     "",
-    "`cosim/control/linear.py` line 73, `e_dot = (b.v_mps[0] - obs.v_mps) - n_ahead * h * "
-    "obs.a_mps2`, takes v_p from the held belief (`cosim/predict.py` `_hold`: the last "
-    "packet's speed, not extrapolated, while line 124 does dead-reckon its position), so "
-    "under ideal communication v_p is one control period old. Plexe "
-    "(`MSCFModel_CC::_ploeg`: `vars->ploegKd * (predSpeed - egoSpeed - vars->ploegH * "
-    "veh->getAcceleration())`, with `predSpeed` SUMO's current leader speed) and Ploeg et "
-    "al. use the current relative speed. Effect on this scenario: platoon minimum gap 0.835 m "
-    "instead of 1.97 m (exact plant, radar information), vehicle 9's speed up to 2.7 m/s off "
-    "(RMS 1.18 m/s). Either extrapolating v_p with the packet's acceleration "
-    "(v_p + age a_p) or an on-board gap/relative-speed measurement would remove it; which "
-    "one the paper intends is for the owner of the baseline to decide.",
+    "The first version of the baseline's `hold` belief held the last packet's speed (one "
+    "control period old under ideal communication) while dead-reckoning its position. This "
+    "cross-check found it (Plexe's `MSCFModel_CC::_ploeg` uses SUMO's current predecessor "
+    "speed: `vars->ploegKd * (predSpeed - egoSpeed - vars->ploegH * "
+    "veh->getAcceleration())`); the belief now extrapolates speed and position with the "
+    "packet's acceleration. The row 'holding v_p' above keeps the size of the old effect.",
 )
 
 
