@@ -780,7 +780,8 @@ def write_report(path: str | Path, *, command: str, scenario: Scenario,
         "",
         "The *replicas* are numpy re-implementations (`ploeg_reference`) that change one "
         "ingredient at a time: the information the follower has of its predecessor "
-        "(`packet`: the packet that left after the previous tick, its speed held or, as cosim does, extrapolated; `radar`: "
+        "(`packet`: the packet that left after the previous tick, its speed held or, as "
+        "cosim does, extrapolated; `radar`: "
         "Plexe's, the true gap and v_p now), and the plant (cosim's exact lag at 10 Hz, or "
         "SUMO's lag model at SUMO's step). Each row: worst follower's RMS and max speed "
         "difference, difference of the platoon's minimum gap, worst gap difference.",
