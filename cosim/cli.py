@@ -67,6 +67,11 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_config(args) -> int:
+    if args.markdown:
+        from .config import schema_markdown
+
+        sys.stdout.write(schema_markdown())
+        return 0
     sc = load_scenario(args.scenario, args.overrides, args.seed)
     sys.stdout.write(sc.to_toml(comments=not args.no_comments))
     return 0
@@ -108,6 +113,8 @@ def _parser() -> argparse.ArgumentParser:
                        "range and meaning")
     _add_scenario_args(c)
     c.add_argument("--no-comments", action="store_true", help="values only")
+    c.add_argument("--markdown", action="store_true", help="print the reference of every key "
+                   "as a markdown table (docs/configuration.md)")
     c.set_defaults(func=_cmd_config)
 
     t = sub.add_parser("topologies", help="list the topology catalogue")

@@ -670,6 +670,20 @@ def schema_rows(cls: type = None, prefix: str = "") -> list[dict[str, Any]]:
     return rows
 
 
+def schema_markdown() -> str:
+    """The configuration reference as a markdown table (``docs/configuration.md``)."""
+    lines = ["# Configuration reference", "",
+             "Generated from the schema by `cosim config --markdown` (a test checks that this "
+             "file is up to date). Every key can be set in a scenario TOML file (nested tables "
+             "as the key's dots show) or on the command line with `--set KEY=VALUE`.", "",
+             "| key | default | unit | allowed | meaning |", "|---|---|---|---|---|"]
+    for row in schema_rows():
+        default = _toml_value(row["default"]).replace("|", "\\|")
+        lines.append(f"| `{row['key']}` | `{default}` | {row['unit'] or '-'} | "
+                     f"{row['range']} | {row['doc']} |")
+    return "\n".join(lines) + "\n"
+
+
 def _to_toml(obj: _Section, comments: bool) -> str:
     lines: list[str] = []
     if comments:

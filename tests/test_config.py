@@ -109,3 +109,12 @@ def test_config_hash_identifies_the_resolved_config():
     a, b = Scenario(), Scenario()
     assert a.config_hash() == b.config_hash()
     assert a.config_hash() != a.with_overrides({"seed": 1}).config_hash()
+
+
+def test_docs_configuration_reference_is_up_to_date():
+    from pathlib import Path
+
+    from cosim.config import schema_markdown
+
+    doc = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
+    assert doc.read_text() == schema_markdown(), "regenerate: cosim config --markdown"
