@@ -439,8 +439,11 @@ class SMPCConfig(_Section):
                          le=1e6)
     c_speed: float = param(1.0, "c_v: weight of each in-neighbor's speed difference",
                            ge=0.0, le=1e6)
-    slack_weight: float = param(1e4, "quadratic penalty of the soft gap constraint's slack",
-                                ge=0.0, le=1e12)
+    slack_weight: float = param(1e4, "quadratic penalty of the soft constraints' slacks "
+                                "(gap >= 0, speed >= 0)", ge=0.0, le=1e12)
+    slack_linear_weight: float = param(1e3, "linear penalty of the soft constraints' slacks "
+                                       "(gap >= 0, speed >= 0): makes the penalty exact",
+                                       ge=0.0, le=1e12)
     input_rate_weight: float = param(0.01, "small penalty on (u(k) - u(k-1))^2 for "
                                      "conditioning", ge=0.0, le=1e6)
     event_grid_points: int = param(11, "points of the uncontrollable-event grid (odd)",

@@ -1,0 +1,956 @@
+"""Our branch-and-bound for the follower MIQP, with PIQP (or DAQP) at the nodes.
+
+Two entry points:
+
+* :func:`solve` takes any :class:`cosim.control.mld.MIQP` (e.g. loaded from ``.npz``), turns
+  it into a :class:`NodeProblem` (reformulating one-hot event groups exactly when the export
+  carries their structure, see below) and solves it; the result's ``x`` is in the export's
+  variable order and ``objective`` is the export's objective of ``x``;
+* :class:`BranchAndBound` is the persistent path used by the controller: built once on a
+  :class:`NodeProblem` whose arrays the caller rewrites in place every tick, then
+  :meth:`BranchAndBound.solve` per tick (the node solvers get only new vectors/matrices per
+  tick and new variable bounds per node).
+
+The algorithm: best-first search with best-bound pruning; branching by variable bounds
+(``x <= floor`` / ``x >= ceil`` for integers, ``e <= c_j`` / ``e >= c_{j+1}`` for an event
+deviation between two grid points); at every node the relaxation's solution is rounded
+(integers rounded, event deviations snapped to the grid, their epigraph variables set to the
+exact cell cost) and, if that point satisfies every constraint, it is an incumbent (no extra
+QP). A node whose rounded point is feasible and costs no more than the node's bound is closed.
+
+Event groups (FORMULATION 6(a)): a one-hot group ``w_k`` over the grid ``c`` that enters the
+problem only through ``e_k = c'w_k`` and a cost sequence ``phi`` (the objective
+``lambda phi'w_k`` and one chance row ``sum_k phi'w_k <= b``) is replaced by the continuous
+``e_k`` in ``[c_0, c_{M-1}]`` and ``t_k >= `` the piecewise-linear interpolation of ``phi`` (its
+epigraph, ``M - 1`` rows). This is exact when ``phi`` is convex in ``c`` (true for normal cell
+probabilities): on the grid ``t_k = phi``, and between grid points the interpolation is the
+convex envelope, a valid relaxation. Only the ``e_k`` are branched (while off-grid).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import piqp
+
+__all__ = ["EventBlock", "NodeProblem", "BnBResult", "BranchAndBound", "solve",
+           "from_miqp", "daqp_available"]
+
+_INF = math.inf
+
+
+def daqp_available() -> bool:
+    """True when the optional DAQP node solver can be imported."""
+    try:
+        import daqp  # noqa: F401
+    except ImportError:  # pragma: no cover - depends on the environment
+        return False
+    return True
+
+
+@dataclass(slots=True)
+class EventBlock:
+    """Reformulated event groups of a :class:`NodeProblem`.
+
+    Parameters
+    ----------
+    e_index : ndarray of int, shape (G,)
+        Variable index of each group's deviation e_k.
+    t_index : ndarray of int, shape (G,)
+        Variable index of each group's epigraph variable t_k.
+    grid : ndarray, shape (M,)
+        The grid values the e_k must take.
+    neg_log_p : ndarray, shape (M,) or (G, M)
+        The cost sequence phi at the grid points (the exact value of t_k on the grid).
+    """
+
+    e_index: np.ndarray
+    t_index: np.ndarray
+    grid: np.ndarray
+    neg_log_p: np.ndarray
+
+    def phi(self) -> np.ndarray:
+        """The cost sequence per group, shape (G, M)."""
+        p = np.asarray(self.neg_log_p, dtype=float)
+        if p.ndim == 1:
+            p = np.broadcast_to(p, (self.e_index.size, p.size))
+        return p
+
+
+@dataclass(slots=True)
+class NodeProblem:
+    """A convex QP with integrality marks: the form the branch-and-bound works on.
+
+    minimise ``0.5 z'Pz + c'z`` s.t. ``A z = b``, ``hl <= G z <= hu``, ``lb <= z <= ub``,
+    ``z[integer]`` integral, ``z[events.e_index]`` on ``events.grid``. ``P`` and ``G`` are
+    Fortran-ordered (PIQP's dense interface); the controller rewrites the arrays in place.
+    """
+
+    P: np.ndarray
+    c: np.ndarray
+    G: np.ndarray
+    hl: np.ndarray
+    hu: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    integer: np.ndarray
+    events: EventBlock | None = None
+    A: np.ndarray | None = None
+    b: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        """Number of variables."""
+        return int(self.c.shape[0])
+
+    def objective(self, z: np.ndarray) -> float:
+        """``0.5 z'Pz + c'z``."""
+        return float(0.5 * z @ (self.P @ z) + self.c @ z)
+
+
+@dataclass(slots=True)
+class BnBResult:
+    """Outcome of one branch-and-bound solve.
+
+    Parameters
+    ----------
+    status : str
+        ``optimal``; ``node_limit`` (the node limit was hit: ``x`` is the best incumbent, or
+        None); ``infeasible``; ``error`` (a node QP failed and no incumbent was found);
+        ``inexact`` (some node QP failed but an incumbent exists: it may not be optimal).
+    x : ndarray or None
+        The solution (export variable order for :func:`solve`, problem order otherwise).
+    objective : float
+        Objective of ``x`` (``inf`` without one).
+    nodes : int
+        Nodes whose relaxation was solved.
+    qp_solves : int
+        QP solves, PIQP confirmations of DAQP verdicts included.
+    time_s : float
+        Wall time of the solve (s).
+    bound : float
+        Lower bound on the optimum proven at the end.
+    """
+
+    status: str
+    x: np.ndarray | None
+    objective: float
+    nodes: int
+    qp_solves: int
+    time_s: float
+    bound: float = -_INF
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------------
+# node solvers
+# ----------------------------------------------------------------------------------------------
+
+_OK, _INFEASIBLE, _FAILED = 0, 1, 2
+
+
+class _PIQPNodes:
+    """PIQP's dense solver set up once on a problem; per node only the bounds change."""
+
+    def __init__(self, prob: NodeProblem, eps: float):
+        self.prob = prob
+        s = piqp.DenseSolver()
+        st = s.settings
+        st.eps_abs = eps
+        st.eps_rel = eps * 1e-1
+        st.eps_duality_gap_abs = eps
+        st.eps_duality_gap_rel = eps * 1e-1
+        # PIQP's default (1e-4) declared feasible nodes infeasible; much tighter (1e-12) let
+        # infeasible nodes run into the iteration limit
+        st.eps_primal_inf = 1e-9
+        st.eps_dual_inf = 1e-9
+        st.max_iter = 200
+        self.solver = s
+        self._setup = False
+        self.stale = True
+
+    def refresh(self) -> None:
+        p = self.prob
+        lbf = np.where(np.isfinite(p.lb), p.lb, -1e30)
+        ubf = np.where(np.isfinite(p.ub), p.ub, 1e30)
+        if not self._setup:
+            self.solver.setup(p.P, p.c, p.A, p.b, p.G, p.hl, p.hu, lbf, ubf)
+            self._setup = True
+        else:
+            self.solver.update(P=p.P, c=p.c, A=p.A, b=p.b, G=p.G, h_l=p.hl, h_u=p.hu)
+        self.stale = False
+
+    def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None]:
+        if self.stale:
+            self.refresh()
+        s = self.solver
+        s.update(x_l=lb, x_u=ub)
+        status = s.solve()
+        if status == piqp.PIQP_SOLVED:
+            return _OK, np.array(s.result.x, copy=True)
+        if status == piqp.PIQP_PRIMAL_INFEASIBLE:
+            return _INFEASIBLE, None
+        return _FAILED, None
+
+
+class _DAQPNodes:
+    """DAQP (dual active set, warm-started across nodes); infeasibility confirmed by PIQP."""
+
+    def __init__(self, prob: NodeProblem, eps: float):
+        import daqp
+
+        self.prob = prob
+        self.model = daqp.Model()
+        self._setup = False
+        self.stale = True
+        n = prob.n
+        m = prob.G.shape[0]
+        p = prob.A.shape[0] if prob.A is not None else 0
+        self._bu = np.empty(n + m + p)
+        self._bl = np.empty(n + m + p)
+        self._sense = np.zeros(n + m + p, dtype=np.int32)
+        self._sense[n + m:] = 5
+        self._n = n
+        self._m = m
+        self._Acat = np.empty((m + p, n))
+        self._eps = eps
+
+    def refresh(self) -> None:
+        p = self.prob
+        n, m = self._n, self._m
+        self._Acat[:m] = p.G
+        if p.A is not None:
+            self._Acat[m:] = p.A
+            self._bu[n + m:] = p.b
+            self._bl[n + m:] = p.b
+        self._bu[n:n + m] = np.minimum(p.hu, 1e30)
+        self._bl[n:n + m] = np.maximum(p.hl, -1e30)
+        H = np.ascontiguousarray(p.P)
+        f = np.ascontiguousarray(p.c)
+        self._bu[:n] = np.minimum(p.ub, 1e30)
+        self._bl[:n] = np.maximum(p.lb, -1e30)
+        if not self._setup:
+            self.model.setup(H, f, self._Acat, self._bu, self._bl, self._sense)
+            self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
+            self._setup = True
+        else:
+            self.model.update(H=H, f=f, A=self._Acat, bupper=self._bu, blower=self._bl)
+        self.stale = False
+
+    def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None]:
+        if self.stale:
+            self.refresh()
+        n = self._n
+        np.minimum(ub, 1e30, out=self._bu[:n])
+        np.maximum(lb, -1e30, out=self._bl[:n])
+        self.model.update(bupper=self._bu, blower=self._bl)
+        x, _, flag, _ = self.model.solve()
+        if flag >= 1:
+            return _OK, np.array(x, copy=True)
+        if flag == -1:
+            return _INFEASIBLE, None
+        return _FAILED, None
+
+
+# ----------------------------------------------------------------------------------------------
+# branch and bound
+# ----------------------------------------------------------------------------------------------
+
+
+class _Search:
+    """Best-first branch-and-bound on one (reduced) NodeProblem with persistent node solvers."""
+
+    def __init__(self, prob: NodeProblem, node_solver: str, eps: float, feas_tol: float,
+                 rel_gap: float, abs_gap: float, branching: str = "first"):
+        self.problem = prob
+        self.feas_tol = feas_tol
+        self.int_tol = 1e-6
+        self.branching = branching
+        self.rel_gap = rel_gap
+        self.abs_gap = abs_gap
+        self._piqp = _PIQPNodes(prob, eps)
+        self._daqp = _DAQPNodes(prob, eps) if node_solver == "daqp" else None
+        self._int = np.asarray(prob.integer, dtype=np.int64)
+        ev = prob.events
+        self._ev = ev
+        if ev is not None:
+            self._grid = np.asarray(ev.grid, dtype=float)
+            self._phi = ev.phi()
+            self._spacing = float(np.min(np.diff(self._grid)))
+            self._gi = np.arange(ev.e_index.size)
+            self._eset = ev.e_index
+        self._free_bin = np.empty(0, dtype=np.int64)
+
+    def refresh(self) -> None:
+        p = self.problem
+        ints = self._int
+        if ints.size:
+            binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
+            nocost = (p.c[ints] == 0.0) & ~np.any(p.P[:, ints] != 0.0, axis=0)
+            self._free_bin = ints[binary & nocost]
+        self._piqp.stale = True
+        if self._daqp is not None:
+            self._daqp.stale = True
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    def _round(self, z: np.ndarray) -> np.ndarray:
+        zr = z.copy()
+        if self._int.size:
+            zr[self._int] = np.round(z[self._int])
+        ev = self._ev
+        if ev is not None:
+            e = z[ev.e_index]
+            j = np.abs(e[:, None] - self._grid[None, :]).argmin(axis=1)
+            zr[ev.e_index] = self._grid[j]
+            zr[ev.t_index] = self._phi[self._gi, j]
+        return zr
+
+    def _repair(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
+        """Greedy repair of a rounded point by flipping cost-free binaries (in place).
+
+        A binary with no cost (zero objective row and column) can take any value for a given
+        rest of the point: flip, one at a time, the one that most reduces the total violation
+        of the rows it appears in (the modes are then read off the trajectory).
+        """
+        cand = self._free_bin
+        if cand.size == 0:
+            return
+        p = self.problem
+        cand = cand[lb[cand] < ub[cand]]
+        if cand.size == 0:
+            return
+        gz = p.G @ z
+        Gc = self._Gbin_cache(cand)
+        with np.errstate(invalid="ignore"):
+            viol = np.maximum(gz - p.hu, 0.0) + np.maximum(p.hl - gz, 0.0)
+            total = float(viol.sum())
+            for _ in range(2 * cand.size):
+                if total <= self.feas_tol:
+                    return
+                d = 1.0 - 2.0 * z[cand]  # +1 flips 0 -> 1, -1 flips 1 -> 0
+                gn = gz[:, None] + Gc * d[None, :]
+                vn = (np.maximum(gn - p.hu[:, None], 0.0)
+                      + np.maximum(p.hl[:, None] - gn, 0.0)).sum(axis=0)
+                j = int(np.argmin(vn))
+                if vn[j] >= total - 1e-12:
+                    return
+                z[cand[j]] += d[j]
+                gz = gn[:, j].copy()
+                total = float(vn[j])
+
+    def _Gbin_cache(self, cand: np.ndarray) -> np.ndarray:
+        return self.problem.G[:, cand]
+
+    def _feasible(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> bool:
+        p = self.problem
+        tol = self.feas_tol
+        if np.any(z < lb - tol * (1.0 + np.abs(lb))) or np.any(z > ub + tol * (1.0 + np.abs(ub))):
+            return False
+        gz = p.G @ z
+        with np.errstate(invalid="ignore"):
+            if np.any(gz > p.hu + tol * (1.0 + np.abs(p.hu))):
+                return False
+            if np.any(gz < p.hl - tol * (1.0 + np.abs(p.hl))):
+                return False
+        if p.A is not None and p.A.shape[0]:
+            if np.any(np.abs(p.A @ z - p.b) > tol * (1.0 + np.abs(p.b))):
+                return False
+        return True
+
+    def _select(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[int, float, float]:
+        """Branching variable (index, left upper bound, right lower bound); index -1: none.
+
+        Integers first, the first fractional one in index order (for the follower MIQP: the
+        earliest mode in the horizon, whose choice constrains the rest most); then the event
+        deviation farthest from the grid.
+        """
+        if self._int.size:
+            zi = z[self._int]
+            free = lb[self._int] < ub[self._int]
+            frac = np.where(free, np.abs(zi - np.round(zi)), 0.0)
+            idx = np.flatnonzero(frac > self.int_tol)
+            if idx.size:
+                j = int(idx[0]) if self.branching == "first" else int(idx[np.argmax(frac[idx])])
+                return int(self._int[j]), math.floor(zi[j]), math.floor(zi[j]) + 1.0
+        ev = self._ev
+        if ev is not None:
+            e = z[ev.e_index]
+            g = self._grid
+            d = np.abs(e[:, None] - g[None, :]).min(axis=1) / self._spacing
+            d = np.where(lb[ev.e_index] < ub[ev.e_index], d, 0.0)
+            j = int(np.argmax(d))
+            if d[j] > 1e-9:
+                ei = int(ev.e_index[j])
+                k = int(np.searchsorted(g, e[j]))  # g[k-1] < e <= g[k]
+                k = min(max(k, 1), g.size - 1)
+                return ei, float(g[k - 1]), float(g[k])
+        if self._int.size:
+            j = int(np.argmax(frac))
+            if frac[j] > 1e-9:
+                return int(self._int[j]), math.floor(zi[j]), math.floor(zi[j]) + 1.0
+        return -1, 0.0, 0.0
+
+    def _node(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, int]:
+        """Solve one node relaxation; returns (status, z, qp solves)."""
+        if self._daqp is None:
+            st, z = self._piqp.solve(lb, ub)
+            return st, z, 1
+        st, z = self._daqp.solve(lb, ub)
+        if st == _OK:
+            return st, z, 1
+        st2, z2 = self._piqp.solve(lb, ub)
+        return st2, z2, 2
+
+    # -- the search ----------------------------------------------------------------------------
+
+    def run(self, lb0: np.ndarray, ub0: np.ndarray, node_limit: int) -> BnBResult:
+        p = self.problem
+        inc_z: np.ndarray | None = None
+        inc = _INF
+        nodes = qps = failures = 0
+        counter = 0
+        heap: list[tuple[float, int, int, np.ndarray, np.ndarray]] = [(-_INF, 0, 0, lb0, ub0)]
+        status = "optimal"
+        bound = _INF
+        abs_gap, rel_gap = self.abs_gap, self.rel_gap
+        while heap:
+            nb, depth_neg, _, lb, ub = heapq.heappop(heap)
+            if nb >= inc - (abs_gap + rel_gap * abs(inc)):
+                bound = min(bound, nb)
+                heap.clear()
+                break
+            if nodes >= node_limit:
+                status = "node_limit"
+                heapq.heappush(heap, (nb, depth_neg, 0, lb, ub))
+                break
+            nodes += 1
+            st, z, n_qp = self._node(lb, ub)
+            qps += n_qp
+            if st == _INFEASIBLE:
+                continue
+            if st == _FAILED:
+                failures += 1
+                continue
+            obj = p.objective(z)
+            if obj >= inc - (abs_gap + rel_gap * abs(inc)):
+                continue
+            zr = self._round(z)
+            closed = False
+            self._repair(zr, lb, ub)
+            if self._feasible(zr, lb, ub):
+                objr = p.objective(zr)
+                if objr < inc:
+                    inc, inc_z = objr, zr
+                closed = objr <= obj + abs_gap + rel_gap * abs(objr)
+            if closed:
+                continue
+            j, left, right = self._select(z, lb, ub)
+            if j < 0:
+                # nothing fractional, yet the rounded point is not feasible: numerical trouble
+                failures += 1
+                continue
+            ub_l = ub.copy()
+            ub_l[j] = left
+            lb_r = lb.copy()
+            lb_r[j] = right
+            counter += 1
+            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb, ub_l))
+            counter += 1
+            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb_r, ub))
+        if heap:
+            bound = min(bound, min(h[0] for h in heap))
+        if status == "optimal":
+            if inc_z is None:
+                status = "error" if failures else "infeasible"
+            elif failures:
+                status = "inexact"
+        bound = min(bound, inc)
+        return BnBResult(status, inc_z, inc, nodes, qps, 0.0, bound=bound,
+                         info={"failures": failures})
+
+
+class _Reduced:
+    """A reduced structure: which variables are free, which rows are kept or become bounds."""
+
+    __slots__ = ("free", "fixed", "rows", "brows", "bvar", "erows", "search", "prob",
+                 "int_full", "e_full", "t_full")
+
+    def __init__(self, full: NodeProblem, free: np.ndarray, rows: np.ndarray,
+                 brows: np.ndarray, bvar: np.ndarray, erows: np.ndarray, opts: dict):
+        self.free = free
+        self.fixed = np.flatnonzero(~np.isin(np.arange(full.n), free))
+        self.rows = rows
+        self.brows = brows
+        self.bvar = bvar  # reduced index of the single free variable of each bound row
+        self.erows = erows
+        nf = free.size
+        pos = -np.ones(full.n, dtype=np.int64)
+        pos[free] = np.arange(nf)
+        integer = pos[np.asarray(full.integer, dtype=np.int64)]
+        integer = integer[integer >= 0]
+        events = None
+        ev = full.events
+        if ev is not None:
+            e_red = pos[ev.e_index]
+            keep = e_red >= 0
+            t_red = pos[ev.t_index]
+            keep &= t_red >= 0
+            if keep.any():
+                phi = ev.phi()[keep]
+                events = EventBlock(e_index=e_red[keep], t_index=t_red[keep],
+                                    grid=np.asarray(ev.grid, dtype=float), neg_log_p=phi)
+        A = b = None
+        if erows.size:
+            A = np.zeros((erows.size, nf), order="F")
+            b = np.zeros(erows.size)
+        self.prob = NodeProblem(P=np.zeros((nf, nf), order="F"), c=np.zeros(nf),
+                                G=np.zeros((rows.size, nf), order="F"),
+                                hl=np.zeros(rows.size), hu=np.zeros(rows.size),
+                                lb=np.zeros(nf), ub=np.zeros(nf), integer=integer,
+                                events=events, A=A, b=b)
+        self.search = _Search(self.prob, **opts)
+
+
+class BranchAndBound:
+    """A persistent branch-and-bound on one :class:`NodeProblem`.
+
+    Before every solve, fixed variables (``lb == ub``) are substituted out, rows without a
+    finite bound or without a free variable are dropped (after checking them) and rows with a
+    single free variable become bounds. Every such reduced structure gets its own node solvers,
+    set up once and cached: per tick they receive new vectors and matrices, per node new
+    variable bounds only.
+
+    Parameters
+    ----------
+    problem : NodeProblem
+        The problem; its arrays may be rewritten in place between solves (same shapes).
+    node_solver : {"piqp", "daqp"}
+        QP solver at the nodes. With ``daqp``, every infeasibility verdict and every failure is
+        re-checked with PIQP.
+    node_limit : int
+        Largest number of nodes per solve.
+    eps : float
+        PIQP's absolute tolerance (relative one a tenth of it).
+    feas_tol : float
+        Largest constraint violation of a rounded point accepted as an incumbent (scaled by
+        ``1 + |row bound|``).
+    rel_gap, abs_gap : float
+        A node is pruned when its bound >= incumbent - (abs_gap + rel_gap |incumbent|).
+    max_structures : int
+        Size of the cache of reduced structures.
+    branching : {"first", "most"}
+        Which fractional integer to branch on: the first in index order (default) or the most
+        fractional; event deviations are branched once the integers are integral.
+    """
+
+    def __init__(self, problem: NodeProblem, *, node_solver: str = "piqp",
+                 node_limit: int = 5000, eps: float = 1e-9, feas_tol: float = 1e-8,
+                 rel_gap: float = 1e-9, abs_gap: float = 1e-9, max_structures: int = 256,
+                 branching: str = "first"):
+        if node_solver not in ("piqp", "daqp"):
+            raise ValueError(f"node_solver must be 'piqp' or 'daqp', got {node_solver!r}")
+        if node_solver == "daqp" and not daqp_available():
+            raise ValueError("node_solver 'daqp' needs the daqp package")
+        self.problem = problem
+        self.node_solver = node_solver
+        self.node_limit = int(node_limit)
+        self._opts = {"node_solver": node_solver, "eps": eps, "feas_tol": feas_tol,
+                      "rel_gap": rel_gap, "abs_gap": abs_gap, "branching": branching}
+        self.feas_tol = feas_tol
+        self.max_structures = int(max_structures)
+        self._cache: dict[bytes, _Reduced] = {}
+        self._int = np.asarray(problem.integer, dtype=np.int64)
+        ev = problem.events
+        self._ev = ev
+        self._grid = np.asarray(ev.grid, dtype=float) if ev is not None else None
+        self._phi = ev.phi() if ev is not None else None
+
+    @property
+    def structures(self) -> int:
+        """Number of reduced structures set up so far."""
+        return len(self._cache)
+
+    def refresh(self) -> None:
+        """Kept for symmetry: every :meth:`solve` reads the problem's arrays afresh."""
+
+    def _initial_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        p = self.problem
+        lb = p.lb.astype(float, copy=True)
+        ub = p.ub.astype(float, copy=True)
+        if self._int.size:
+            lb[self._int] = np.ceil(lb[self._int] - 1e-9)
+            ub[self._int] = np.floor(ub[self._int] + 1e-9)
+        ev = self._ev
+        if ev is not None:
+            g = self._grid
+            for ei in ev.e_index:
+                lo = g[g >= lb[ei] - 1e-9]
+                hi = g[g <= ub[ei] + 1e-9]
+                if lo.size == 0 or hi.size == 0:
+                    return None
+                lb[ei], ub[ei] = lo[0], hi[-1]
+        if np.any(lb > ub + 1e-12):
+            return None
+        return lb, ub
+
+    def _fixed_t(self, lb: np.ndarray, ub: np.ndarray) -> None:
+        """An event whose e is fixed on the grid fixes its epigraph variable to phi(e)."""
+        ev = self._ev
+        if ev is None:
+            return
+        e_fixed = lb[ev.e_index] == ub[ev.e_index]
+        if not e_fixed.any():
+            return
+        g = self._grid
+        for k in np.flatnonzero(e_fixed):
+            j = int(np.abs(g - lb[ev.e_index[k]]).argmin())
+            ti = ev.t_index[k]
+            val = self._phi[k, j]
+            if lb[ti] <= val <= ub[ti]:
+                lb[ti] = ub[ti] = val
+
+    def solve(self) -> BnBResult:
+        """Solve the problem as it currently is."""
+        t0 = time.perf_counter()
+        p = self.problem
+        init = self._initial_bounds()
+        if init is None:
+            return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
+        lb, ub = init
+        self._fixed_t(lb, ub)
+        fixed = lb == ub
+        free = np.flatnonzero(~fixed)
+        fix = np.flatnonzero(fixed)
+        xf = lb[fix]
+        tol = self.feas_tol
+        # rows
+        G = p.G
+        Gf = G[:, free]
+        off = G[:, fix] @ xf if fix.size else np.zeros(G.shape[0])
+        nnz = np.count_nonzero(Gf, axis=1)
+        active = np.isfinite(p.hl) | np.isfinite(p.hu)
+        const_rows = active & (nnz == 0)
+        if const_rows.any():
+            o = off[const_rows]
+            with np.errstate(invalid="ignore"):
+                bad = (o > p.hu[const_rows] + tol * (1 + np.abs(p.hu[const_rows]))) | \
+                      (o < p.hl[const_rows] - tol * (1 + np.abs(p.hl[const_rows])))
+            if np.any(bad):
+                return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
+        brows = np.flatnonzero(active & (nnz == 1))
+        rows = np.flatnonzero(active & (nnz >= 2))
+        erows = np.empty(0, dtype=np.int64)
+        if p.A is not None and p.A.shape[0]:
+            Af = p.A[:, free]
+            ennz = np.count_nonzero(Af, axis=1)
+            eoff = p.A[:, fix] @ xf if fix.size else np.zeros(p.A.shape[0])
+            ec = ennz == 0
+            if np.any(np.abs(eoff[ec] - p.b[ec]) > tol * (1 + np.abs(p.b[ec]))):
+                return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
+            erows = np.flatnonzero(~ec)
+        key = b"".join((np.packbits(fixed).tobytes(), b"|", np.packbits(
+            np.isin(np.arange(G.shape[0]), rows)).tobytes(), b"|", brows.tobytes(), b"|",
+            erows.tobytes()))
+        red = self._cache.get(key)
+        if red is None:
+            bvar = np.argmax(Gf[brows] != 0.0, axis=1) if brows.size else \
+                np.empty(0, dtype=np.int64)
+            red = _Reduced(p, free, rows, brows, bvar, erows, self._opts)
+            if len(self._cache) >= self.max_structures:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[key] = red
+        rp = red.prob
+        # fill the reduced problem
+        rp.P[:, :] = p.P[np.ix_(free, free)]
+        rp.c[:] = p.c[free]
+        if fix.size:
+            rp.c += p.P[np.ix_(free, fix)] @ xf
+        rp.G[:, :] = Gf[rows]
+        rp.hl[:] = p.hl[rows] - off[rows]
+        rp.hu[:] = p.hu[rows] - off[rows]
+        if erows.size:
+            rp.A[:, :] = Af[erows]
+            rp.b[:] = p.b[erows] - eoff[erows]
+        rlb = lb[free]
+        rub = ub[free]
+        if brows.size:
+            coef = Gf[brows, red.bvar]
+            lo = (p.hl[brows] - off[brows]) / coef
+            hi = (p.hu[brows] - off[brows]) / coef
+            neg = coef < 0.0
+            lo[neg], hi[neg] = hi[neg], lo[neg].copy()
+            np.maximum.at(rlb, red.bvar, lo)
+            np.minimum.at(rub, red.bvar, hi)
+            rint = rp.integer
+            if rint.size:
+                rlb[rint] = np.ceil(rlb[rint] - 1e-9)
+                rub[rint] = np.floor(rub[rint] + 1e-9)
+            rev = rp.events
+            if rev is not None:
+                g = self._grid
+                for ei in rev.e_index:
+                    lo_g = g[g >= rlb[ei] - 1e-9]
+                    hi_g = g[g <= rub[ei] + 1e-9]
+                    if lo_g.size == 0 or hi_g.size == 0:
+                        return BnBResult("infeasible", None, _INF, 0, 0,
+                                         time.perf_counter() - t0)
+                    rlb[ei], rub[ei] = lo_g[0], hi_g[-1]
+            if np.any(rlb > rub + tol * (1 + np.abs(rub))):
+                return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
+            np.minimum(rlb, rub, out=rlb)
+        rp.lb[:] = rlb
+        rp.ub[:] = rub
+        red.search.refresh()
+        res = red.search.run(rlb.copy(), rub.copy(), self.node_limit)
+        if res.x is not None:
+            z = np.empty(p.n)
+            z[free] = res.x
+            z[fix] = xf
+            res.x = z
+            res.objective = p.objective(z)
+        res.time_s = time.perf_counter() - t0
+        return res
+
+
+# ----------------------------------------------------------------------------------------------
+# generic entry point on exported MIQPs
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class _Mapping:
+    """How a NodeProblem's variables map back onto an export's."""
+
+    n_export: int
+    keep: np.ndarray  # export indices of the node problem's first len(keep) variables
+    groups: np.ndarray | None  # (G, M) export indices of w, when reformulated
+    e_index: np.ndarray | None  # node-problem indices of e_k
+    grid: np.ndarray | None
+
+
+def _convex(grid: np.ndarray, phi: np.ndarray) -> bool:
+    slopes = np.diff(phi) / np.diff(grid)
+    return bool(np.all(np.diff(slopes) >= -1e-9 * (1.0 + np.abs(slopes[1:]))))
+
+
+def _try_reformulate(miqp: Any) -> tuple[NodeProblem, _Mapping] | None:
+    """Exact epigraph reformulation of the export's event groups, or None if not applicable."""
+    ex = getattr(miqp, "extras", {}) or {}
+    if not all(k in ex for k in ("event_groups", "event_grid", "event_link")):
+        return None
+    groups = np.asarray(ex["event_groups"], dtype=np.int64)
+    grid = np.asarray(ex["event_grid"], dtype=float).ravel()
+    link = np.asarray(ex["event_link"], dtype=np.int64).ravel()
+    if groups.ndim != 2 or groups.shape[1] != grid.size or groups.shape[0] != link.size:
+        return None
+    if groups.shape[0] == 0 or np.any(np.diff(grid) <= 0):
+        return None
+    n = miqp.n
+    wmask = np.zeros(n, dtype=bool)
+    wmask[groups.ravel()] = True
+    if np.any(wmask[link]):
+        return None
+    P, c = miqp.P, miqp.c
+    if np.any(P[wmask] != 0.0) or np.any(P[:, wmask] != 0.0):
+        return None
+    ints = set(int(i) for i in miqp.integer)
+    if not all(int(i) in ints for i in groups.ravel()) or any(int(i) in ints for i in link):
+        return None
+    Gn, M = groups.shape
+    # equalities: for every group exactly a one-hot row and a link row; no other row uses w
+    A, b = miqp.A_eq, miqp.b_eq
+    used_rows = set()
+    for k in range(Gn):
+        gk = groups[k]
+        rows = np.flatnonzero(np.any(A[:, gk] != 0.0, axis=1))
+        onehot = link_row = None
+        for r in rows:
+            a = A[r]
+            others = np.flatnonzero(a != 0.0)
+            if set(others) <= set(gk) and np.allclose(a[gk], a[gk][0]) and a[gk][0] != 0.0 \
+                    and abs(b[r] / a[gk][0] - 1.0) < 1e-12:
+                onehot = r
+            elif set(others) <= set(gk) | {int(link[k])} and a[link[k]] != 0.0 \
+                    and np.allclose(-a[gk] / a[link[k]], grid) and b[r] == 0.0:
+                link_row = r
+        if onehot is None or link_row is None or len(rows) != 2:
+            return None
+        used_rows.update((onehot, link_row))
+    # inequalities: at most one row uses w (the chance row), its per-group sequence convex
+    G, h = miqp.G, miqp.h
+    wrows = np.flatnonzero(np.any(G[:, wmask] != 0.0, axis=1))
+    if wrows.size > 1:
+        return None
+    phis = np.zeros((Gn, M))
+    lam = np.zeros(Gn)
+    alpha = np.zeros(Gn)
+    beta = np.zeros(Gn)
+    for k in range(Gn):
+        cw = c[groups[k]]
+        if wrows.size:
+            phi = G[wrows[0], groups[k]].astype(float)
+        else:
+            phi = cw.astype(float)
+        if not _convex(grid, phi):
+            return None
+        # objective sequence = lam phi + alpha + beta grid, lam >= 0
+        X = np.column_stack([phi, np.ones(M), grid])
+        coef, *_ = np.linalg.lstsq(X, cw, rcond=None)
+        if np.max(np.abs(X @ coef - cw)) > 1e-9 * (1.0 + np.max(np.abs(cw))) or coef[0] < -1e-12:
+            return None
+        phis[k] = phi
+        lam[k], alpha[k], beta[k] = max(coef[0], 0.0), coef[1], coef[2]
+    # allowed grid values from the w bounds (must be a contiguous range)
+    lbx, ubx = miqp.lb, miqp.ub
+    e_lo = np.empty(Gn)
+    e_hi = np.empty(Gn)
+    for k in range(Gn):
+        allowed = ubx[groups[k]] >= 0.5
+        fixed = lbx[groups[k]] >= 0.5
+        if fixed.sum() > 1:
+            return None
+        if fixed.any():
+            allowed = fixed
+        idx = np.flatnonzero(allowed)
+        if idx.size == 0 or idx[-1] - idx[0] + 1 != idx.size:
+            return None
+        e_lo[k], e_hi[k] = grid[idx[0]], grid[idx[-1]]
+    keep = np.flatnonzero(~wmask)
+    nk = keep.size
+    nn = nk + Gn
+    pos = -np.ones(n, dtype=np.int64)
+    pos[keep] = np.arange(nk)
+    Pn = np.zeros((nn, nn), order="F")
+    Pn[:nk, :nk] = P[np.ix_(keep, keep)]
+    cn = np.zeros(nn)
+    cn[:nk] = c[keep]
+    e_idx = pos[link]
+    t_idx = nk + np.arange(Gn)
+    cn[e_idx] += beta
+    cn[t_idx] = lam
+    # rows: the G rows without w, then the chance row, then the epigraphs
+    plain = np.setdiff1d(np.arange(G.shape[0]), wrows)
+    m = plain.size + wrows.size + Gn * (M - 1)
+    Gm = np.zeros((m, nn), order="F")
+    hl = np.full(m, -_INF)
+    hu = np.full(m, _INF)
+    Gm[: plain.size, :nk] = G[np.ix_(plain, keep)]
+    hu[: plain.size] = h[plain]
+    r = plain.size
+    if wrows.size:
+        Gm[r, :nk] = G[wrows[0], keep]
+        Gm[r, t_idx] = 1.0
+        hu[r] = h[wrows[0]]
+        r += 1
+    for k in range(Gn):
+        slopes = np.diff(phis[k]) / np.diff(grid)
+        for s in range(M - 1):
+            Gm[r, t_idx[k]] = 1.0
+            Gm[r, e_idx[k]] = -slopes[s]
+            hl[r] = phis[k][s] - slopes[s] * grid[s]
+            r += 1
+    lb = np.empty(nn)
+    ub = np.empty(nn)
+    lb[:nk], ub[:nk] = lbx[keep], ubx[keep]
+    lb[e_idx] = np.maximum(lb[e_idx], e_lo)
+    ub[e_idx] = np.minimum(ub[e_idx], e_hi)
+    lb[t_idx] = phis.min(axis=1)
+    ub[t_idx] = phis.max(axis=1)
+    other_rows = np.setdiff1d(np.arange(A.shape[0]), sorted(used_rows))
+    An = bn = None
+    if other_rows.size:
+        An = np.zeros((other_rows.size, nn), order="F")
+        An[:, :nk] = A[np.ix_(other_rows, keep)]
+        bn = b[other_rows].astype(float)
+    integer = pos[np.array(sorted(i for i in ints if not wmask[i]), dtype=np.int64)]
+    events = EventBlock(e_index=e_idx, t_index=t_idx, grid=grid, neg_log_p=phis)
+    prob = NodeProblem(P=Pn, c=cn, G=Gm, hl=hl, hu=hu, lb=lb, ub=ub, integer=integer,
+                       events=events, A=An, b=bn)
+    return prob, _Mapping(n, keep, groups, e_idx, grid)
+
+
+def from_miqp(miqp: Any, reformulate: bool = True) -> tuple[NodeProblem, _Mapping]:
+    """Turn an export into a :class:`NodeProblem` (with the event reformulation if possible).
+
+    Parameters
+    ----------
+    miqp : MIQP
+        The plain MIQP.
+    reformulate : bool
+        Try the exact epigraph reformulation of the event groups (needs the extras
+        ``event_groups``, ``event_grid``, ``event_link`` and the structure described in the
+        module docstring); otherwise, or when it does not apply, every integer is branched.
+    """
+    if reformulate:
+        out = _try_reformulate(miqp)
+        if out is not None:
+            return out
+    n = miqp.n
+    m = miqp.G.shape[0]
+    prob = NodeProblem(P=np.asfortranarray(miqp.P, dtype=float), c=miqp.c.astype(float),
+                       G=np.asfortranarray(miqp.G.reshape(m, n), dtype=float),
+                       hl=np.full(m, -_INF), hu=miqp.h.astype(float),
+                       lb=miqp.lb.astype(float), ub=miqp.ub.astype(float),
+                       integer=np.asarray(miqp.integer, dtype=np.int64),
+                       A=(np.asfortranarray(miqp.A_eq, dtype=float) if miqp.A_eq.shape[0]
+                          else None),
+                       b=(miqp.b_eq.astype(float) if miqp.A_eq.shape[0] else None))
+    return prob, _Mapping(n, np.arange(n), None, None, None)
+
+
+def _to_export(z: np.ndarray, mp: _Mapping) -> np.ndarray:
+    x = np.zeros(mp.n_export)
+    x[mp.keep] = z[: mp.keep.size]
+    if mp.groups is not None:
+        e = z[mp.e_index]
+        j = np.abs(e[:, None] - mp.grid[None, :]).argmin(axis=1)
+        x[mp.groups[np.arange(mp.groups.shape[0]), j]] = 1.0
+        x[mp.keep[mp.e_index]] = mp.grid[j]
+    return x
+
+
+def solve(miqp: Any, *, node_solver: str = "piqp", node_limit: int = 100_000,
+          reformulate: bool = True, **options: Any) -> BnBResult:
+    """Solve an MIQP in the export form exactly by our branch-and-bound.
+
+    Parameters
+    ----------
+    miqp : MIQP
+        minimise ``0.5 x'Px + c'x`` s.t. ``A_eq x = b_eq``, ``G x <= h``, ``lb <= x <= ub``,
+        ``x[integer]`` integral (integers should be bounded).
+    node_solver : {"piqp", "daqp"}
+        QP solver at the nodes.
+    node_limit : int
+        Node limit (status ``node_limit`` with the best incumbent when hit).
+    reformulate : bool
+        Use the exact epigraph reformulation of one-hot event groups when the export describes
+        them (extras ``event_groups``, ``event_grid``, ``event_link``).
+    **options
+        Passed to :class:`BranchAndBound` (``eps``, ``feas_tol``, ``rel_gap``, ``abs_gap``).
+
+    Returns
+    -------
+    BnBResult
+        ``x`` in the export's variable order, ``objective`` = ``miqp.objective(x)``.
+    """
+    t0 = time.perf_counter()
+    try:
+        prob, mp = from_miqp(miqp, reformulate=reformulate)
+        bb = BranchAndBound(prob, node_solver=node_solver, node_limit=node_limit, **options)
+        res = bb.solve()
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        return BnBResult("error", None, _INF, 0, 0, time.perf_counter() - t0,
+                         info={"error": str(exc)})
+    if res.x is not None:
+        x = _to_export(res.x, mp)
+        res.x = x
+        res.objective = float(miqp.objective(x))
+    res.info["reformulated"] = mp.groups is not None
+    res.time_s = time.perf_counter() - t0
+    return res

@@ -1,0 +1,941 @@
+"""The follower's hybrid stochastic MPC as a mixed-integer QP in plain matrices.
+
+One :class:`FollowerMLD` is built per vehicle (from its id, its sorted in-neighbour ids and a
+frozen :class:`MLDParams`). At every tick :meth:`FollowerMLD.update` writes the tick's data
+(own state, beliefs) into preallocated arrays: only vectors, a few matrix columns scaled by the
+predecessor's forecast std, and tight per-tick big-M values change. Two views of the same
+problem are then available:
+
+* :meth:`FollowerMLD.export`: the plain one-hot MIQP (:class:`MIQP`): minimise
+  ``0.5 x'Px + c'x`` subject to ``A_eq x = b_eq``, ``G x <= h``, ``lb <= x <= ub``,
+  ``x[integer]`` integral; any MIQP solver can check it;
+* :attr:`FollowerMLD.qp` (a :class:`cosim.control.bnb.NodeProblem`): the equivalent internal
+  form the branch-and-bound solves, in which every one-hot event group is replaced by a
+  continuous deviation ``e_k`` and the exact epigraph ``t_k`` of ``-ln p`` (FORMULATION 6(a)).
+
+Variables of the export, in order (``N`` = horizon, ``G = N`` event groups, ``M`` grid points):
+
+=================  ======  ============================================================
+block              size    meaning
+=================  ======  ============================================================
+``u``              N       inputs u(0..N-1) (m/s^2)
+``e``              G       the reference predecessor's speed deviation at k = 0..N-1, in
+                           units of its forecast std (``e_k = c' w_k``)
+``s``              1       slack of the soft gap constraint d(k) + s >= 0 (m)
+``s_v``            1       slack of the soft lower speed bound v(k) + s_v >= 0 (m/s)
+``delta_e``        N       emergency-braking mode at k = 0..N-1 (1 iff gap error + d_under <= 0)
+``delta_v``        N       moving guard at k = 0..N-1 (1 iff v(k) > 2 |a_min| t_s)
+``w``              G M     one-hot uncontrollable events, group k = step k (k = 0..N-1)
+=================  ======  ============================================================
+
+The ego's states are condensed (affine in ``u``); positions are ego-relative (the ego is at 0
+at k = 0). Decisions documented in ``docs/_parts/smpc.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .base import Belief
+
+__all__ = ["MLDParams", "MIQP", "FollowerMLD", "event_grid", "TickData"]
+
+_INF = math.inf
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MLDParams:
+    """Parameters of one follower's MIQP (SI units; defaults: the paper's Table I).
+
+    Parameters
+    ----------
+    horizon_steps : int
+        Horizon N (steps).
+    step_s : float
+        Control period t_s (s).
+    length_m, standstill_m, headway_s, eb_threshold_m : float
+        Vehicle length l_v (m), standstill distance d_s (m), time headway tau (s) and the
+        emergency-braking threshold d_under on the gap error (m).
+    driveline_bandwidth_per_s : float
+        Driveline bandwidth f (1/s): a+ = a + t_s f (u - a).
+    accel_min_mps2, accel_max_mps2, input_min_mps2, input_max_mps2 : float
+        Bounds on a and u (m/s^2); u_min is also the emergency-braking input.
+    speed_max_mps : float
+        Speed limit v_max (m/s).
+    prob_weight : float
+        q of the probability cost -q ln pi(w).
+    chance_level_per_step : float
+        ln pi(w) >= N ln(this) (p_tilde = this^N).
+    q_gap_error, q_speed_diff, q_accel : float
+        Q = diag of the weights of Delta d (1/m^2), Delta v (s^2/m^2) and a (s^4/m^2).
+    c_gap, c_speed : float
+        c_d, c_v: weights of every in-neighbour's spacing error and speed difference.
+    slack_weight : float
+        Quadratic penalty of the soft gap constraint's slack (1/m^2).
+    slack_linear_weight : float
+        Linear penalty of that slack (1/m): makes the penalty exact (no violation while the
+        hard constraint is satisfiable and its multiplier is below this).
+    input_rate_weight : float
+        Small penalty on (u(k) - u(k-1))^2 for conditioning.
+    event_grid_points : int
+        Points of the event grid (odd, >= 5).
+    event_grid_span_sigma : float
+        The grid spans +- this many standard deviations.
+    """
+
+    horizon_steps: int = 7
+    step_s: float = 0.1
+    length_m: float = 5.0
+    standstill_m: float = 2.0
+    headway_s: float = 0.6
+    eb_threshold_m: float = 0.5
+    driveline_bandwidth_per_s: float = 10.0
+    accel_min_mps2: float = -4.0
+    accel_max_mps2: float = 3.0
+    input_min_mps2: float = -4.0
+    input_max_mps2: float = 3.0
+    speed_max_mps: float = 35.0
+    prob_weight: float = 10.0
+    chance_level_per_step: float = 0.01
+    q_gap_error: float = 2.0
+    q_speed_diff: float = 1.0
+    q_accel: float = 1.0
+    c_gap: float = 1.0
+    c_speed: float = 1.0
+    slack_weight: float = 1e4
+    slack_linear_weight: float = 1e3
+    input_rate_weight: float = 0.01
+    event_grid_points: int = 11
+    event_grid_span_sigma: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.horizon_steps < 1:
+            raise ValueError("horizon_steps must be >= 1")
+        if self.event_grid_points < 3 or self.event_grid_points % 2 == 0:
+            raise ValueError("event_grid_points must be odd and >= 3")
+        if not 0.0 < self.chance_level_per_step < 1.0:
+            raise ValueError("chance_level_per_step must be in (0, 1)")
+        if self.input_min_mps2 >= self.input_max_mps2 or self.accel_min_mps2 >= 0.0:
+            raise ValueError("inconsistent input/acceleration bounds")
+
+    @property
+    def moving_speed_mps(self) -> float:
+        """Threshold of the moving guard, 2 |a_min| t_s (m/s)."""
+        return 2.0 * abs(self.accel_min_mps2) * self.step_s
+
+
+def event_grid(points: int, span_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The event grid and the cost ``-ln p`` of each cell.
+
+    Parameters
+    ----------
+    points : int
+        Number of grid points (odd).
+    span_sigma : float
+        The grid spans +- this many standard deviations.
+
+    Returns
+    -------
+    grid : ndarray, shape (points,)
+        Grid values c_m (standard deviations).
+    neg_log_p : ndarray, shape (points,)
+        -ln p_m, p_m the standard-normal mass of the cell of width = grid spacing centred on
+        c_m, renormalised over the cells. Convex in c (the normal density is log-concave).
+    """
+    grid = np.linspace(-span_sigma, span_sigma, points)
+    half = 0.5 * (grid[1] - grid[0])
+    cdf = np.array([0.5 * math.erfc(-z / math.sqrt(2.0)) for z in np.r_[grid - half,
+                                                                          grid[-1] + half]])
+    p = np.diff(cdf)
+    p = p / p.sum()
+    return grid, -np.log(p)
+
+
+@dataclass(slots=True)
+class MIQP:
+    """A mixed-integer QP in plain matrices.
+
+    minimise ``0.5 x'Px + c'x`` subject to ``A_eq x = b_eq``, ``G x <= h``,
+    ``lb <= x <= ub`` and ``x[integer]`` integral. Infinite entries of ``h`` / ``lb`` / ``ub``
+    mean no bound.
+
+    Parameters
+    ----------
+    P : ndarray, shape (n, n)
+        Symmetric positive semi-definite cost matrix.
+    c : ndarray, shape (n,)
+    A_eq : ndarray, shape (p, n)
+    b_eq : ndarray, shape (p,)
+    G : ndarray, shape (m, n)
+    h : ndarray, shape (m,)
+    lb, ub : ndarray, shape (n,)
+    integer : ndarray of int
+        Indices of the integral variables.
+    extras : dict of str to ndarray
+        Optional arrays saved alongside (e.g. ``event_groups``, ``event_grid``,
+        ``event_link``, ``constant``, a stored solution ``x`` and ``objective``).
+    """
+
+    P: np.ndarray
+    c: np.ndarray
+    A_eq: np.ndarray
+    b_eq: np.ndarray
+    G: np.ndarray
+    h: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    integer: np.ndarray
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+    _NAMES = ("P", "c", "A_eq", "b_eq", "G", "h", "lb", "ub", "integer")
+
+    @property
+    def n(self) -> int:
+        """Number of variables."""
+        return int(self.c.shape[0])
+
+    def objective(self, x: np.ndarray) -> float:
+        """``0.5 x'Px + c'x`` (constants dropped)."""
+        x = np.asarray(x, dtype=float)
+        return float(0.5 * x @ self.P @ x + self.c @ x)
+
+    def violation(self, x: np.ndarray) -> float:
+        """Largest violation of any constraint (equalities, inequalities, bounds, integrality)."""
+        x = np.asarray(x, dtype=float)
+        parts = [0.0]
+        if self.A_eq.shape[0]:
+            parts.append(float(np.max(np.abs(self.A_eq @ x - self.b_eq))))
+        if self.G.shape[0]:
+            parts.append(float(np.max(self.G @ x - self.h)))
+        parts.append(float(np.max(self.lb - x)))
+        parts.append(float(np.max(x - self.ub)))
+        if self.integer.size:
+            xi = x[self.integer]
+            parts.append(float(np.max(np.abs(xi - np.round(xi)))))
+        return max(parts)
+
+    def save(self, path: str | Path) -> None:
+        """Write an ``.npz`` with arrays ``P, c, A_eq, b_eq, G, h, lb, ub, integer`` (+ extras)."""
+        arrays = {name: getattr(self, name) for name in self._NAMES}
+        arrays.update(self.extras)
+        np.savez(Path(path), **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path) -> MIQP:
+        """Read an ``.npz`` written by :meth:`save` (or by anyone with the same array names)."""
+        with np.load(Path(path)) as data:
+            arrays = {k: np.array(data[k]) for k in data.files}
+        core = {name: arrays.pop(name) for name in cls._NAMES}
+        n = core["c"].shape[0]
+        for name in ("A_eq", "G"):
+            if core[name].size == 0:
+                core[name] = core[name].reshape(0, n)
+        return cls(P=core["P"].astype(float), c=core["c"].astype(float),
+                   A_eq=core["A_eq"].astype(float), b_eq=core["b_eq"].astype(float),
+                   G=core["G"].astype(float), h=core["h"].astype(float),
+                   lb=core["lb"].astype(float), ub=core["ub"].astype(float),
+                   integer=core["integer"].astype(np.int64).ravel(), extras=arrays)
+
+
+@dataclass(frozen=True, slots=True)
+class TickData:
+    """What one tick's MIQP was built from (for diagnostics and plans).
+
+    Parameters
+    ----------
+    v0_mps, a0_mps2, u_prev_mps2 : float
+        The ego's speed, acceleration (as used by the model) and last input.
+    ref_active : bool
+        The reference predecessor's terms are in the problem.
+    events_active : bool
+        The uncontrollable events are active (reference belief uncertain).
+    delta_e0, delta_v0 : int
+        Presolved modes at k = 0.
+    """
+
+    v0_mps: float
+    a0_mps2: float
+    u_prev_mps2: float
+    ref_active: bool
+    events_active: bool
+    delta_e0: int
+    delta_v0: int
+
+
+class _Lin:
+    """A build-time affine expression ``cu'u + ce'e + ct'theta`` (e in unit std)."""
+
+    __slots__ = ("cu", "ce", "ct")
+
+    def __init__(self, n_u: int, n_e: int, n_t: int):
+        self.cu = np.zeros(n_u)
+        self.ce = np.zeros(n_e)
+        self.ct = np.zeros(n_t)
+
+    def copy(self) -> _Lin:
+        out = _Lin.__new__(_Lin)
+        out.cu, out.ce, out.ct = self.cu.copy(), self.ce.copy(), self.ct.copy()
+        return out
+
+    def __add__(self, other: _Lin) -> _Lin:
+        out = self.copy()
+        out.cu += other.cu
+        out.ce += other.ce
+        out.ct += other.ct
+        return out
+
+    def __sub__(self, other: _Lin) -> _Lin:
+        return self + other * -1.0
+
+    def __mul__(self, s: float) -> _Lin:
+        out = self.copy()
+        out.cu *= s
+        out.ce *= s
+        out.ct *= s
+        return out
+
+    __rmul__ = __mul__
+
+
+class FollowerMLD:
+    """One follower's MIQP, built once, updated per tick.
+
+    Parameters
+    ----------
+    vehicle : int
+        The ego's id n (>= 1).
+    in_neighbors : tuple of int
+        Sorted ids of the vehicles whose beliefs the ego receives (may include vehicles behind
+        it in bidirectional graphs).
+    params : MLDParams
+        The parameters.
+
+    Notes
+    -----
+    The *reference predecessor* (used for Delta d, Delta v, the modes, the events and the soft
+    gap) is the nearest heard predecessor ``p = max{i in in_neighbors, i < n}``; the
+    ``n - 1 - p`` unheard vehicles between it and the ego are assumed at their desired spacing
+    at the ego's speed: the immediate predecessor's position is estimated as
+    ``x_p - (n - 1 - p) (tau v_n + d_s + l_v)`` and its speed as ``v_p``. Without any heard
+    predecessor those terms are absent (modes fixed to 0, events off).
+    """
+
+    def __init__(self, vehicle: int, in_neighbors: tuple[int, ...], params: MLDParams):
+        from .bnb import EventBlock, NodeProblem  # local: bnb imports nothing from here
+
+        self.vehicle = int(vehicle)
+        self.in_neighbors = tuple(sorted(int(i) for i in in_neighbors))
+        if self.vehicle in self.in_neighbors:
+            raise ValueError("a vehicle cannot be its own in-neighbour")
+        self.params = prm = params
+        N = self.N = prm.horizon_steps
+        ts = prm.step_s
+        preds = [i for i in self.in_neighbors if i < self.vehicle]
+        self.ref = max(preds) if preds else None
+        self.n_unheard = (self.vehicle - 1 - self.ref) if self.ref is not None else 0
+        self.others = tuple(i for i in self.in_neighbors if i != self.ref)
+        self.grid, self.neg_log_p = event_grid(prm.event_grid_points, prm.event_grid_span_sigma)
+        self.M = M = self.grid.size
+        self.G = Gn = N  # event groups at k = 0..N-1
+        self.budget = -N * math.log(prm.chance_level_per_step)
+
+        # ---- index layout of the core variables --------------------------------------------
+        self.iu = np.arange(0, N)
+        self.ie = np.arange(N, N + Gn)
+        self.i_s = N + Gn
+        self.i_sv = N + Gn + 1
+        self.ide = np.arange(N + Gn + 2, 2 * N + Gn + 2)
+        self.idv = np.arange(2 * N + Gn + 2, 3 * N + Gn + 2)
+        self.n_core = nc = 3 * N + Gn + 2
+
+        # ---- theta: the tick's data vector -------------------------------------------------
+        # [1, v0, a0, u_prev, xp0, mu(0..N), then per other neighbour: x0, v(0..N)]
+        th = {"one": 0, "v0": 1, "a0": 2, "uprev": 3, "xp0": 4}
+        self._th_mu = 5 + np.arange(N + 1)
+        n_t = 5 + (N + 1)
+        self._th_nb: dict[int, tuple[int, np.ndarray]] = {}
+        for i in self.others:
+            self._th_nb[i] = (n_t, n_t + 1 + np.arange(N + 1))
+            n_t += N + 2
+        self.n_theta = n_t
+        self._theta = np.zeros(n_t)
+        self._theta[0] = 1.0
+
+        def lin() -> _Lin:
+            return _Lin(N, Gn, n_t)
+
+        # ---- ego condensed model ------------------------------------------------------------
+        f = prm.driveline_bandwidth_per_s
+        A = np.array([[1.0, ts, 0.0], [0.0, 1.0, ts], [0.0, 0.0, 1.0 - ts * f]])
+        B = np.array([0.0, 0.0, ts * f])
+        Su = np.zeros((N + 1, 3, N))
+        S0 = np.zeros((N + 1, 3, 3))
+        S0[0] = np.eye(3)
+        for k in range(N):
+            S0[k + 1] = A @ S0[k]
+            Su[k + 1] = A @ Su[k]
+            Su[k + 1][:, k] += B
+        self._Su, self._S0 = Su, S0
+        ex, ev, ea = [], [], []
+        for k in range(N + 1):
+            trip = []
+            for r in range(3):
+                e_ = lin()
+                e_.cu[:] = Su[k, r]
+                e_.ct[th["v0"]] = S0[k, r, 1]
+                e_.ct[th["a0"]] = S0[k, r, 2]
+                trip.append(e_)
+            ex.append(trip[0])
+            ev.append(trip[1])
+            ea.append(trip[2])
+
+        # ---- beliefs as expressions ---------------------------------------------------------
+        tau, ds, lv = prm.headway_s, prm.standstill_m, prm.length_m
+        xb: dict[int, list[_Lin]] = {}
+        vb: dict[int, list[_Lin]] = {}
+        if self.ref is not None:
+            xs, vs = [], []
+            for k in range(N + 1):
+                e_ = lin()
+                e_.ct[th["xp0"]] = 1.0
+                e_.ct[self._th_mu[:k]] = ts
+                e_.ce[:k] = ts
+                xs.append(e_)
+                e_ = lin()
+                e_.ct[self._th_mu[k]] = 1.0
+                if k < Gn:
+                    e_.ce[k] = 1.0
+                vs.append(e_)
+            xb[self.ref], vb[self.ref] = xs, vs
+        for i in self.others:
+            i0, iv = self._th_nb[i]
+            xs, vs = [], []
+            for k in range(N + 1):
+                e_ = lin()
+                e_.ct[i0] = 1.0
+                e_.ct[iv[:k]] = ts
+                xs.append(e_)
+                e_ = lin()
+                e_.ct[iv[k]] = 1.0
+                vs.append(e_)
+            xb[i], vb[i] = xs, vs
+
+        def speed_of(j: int, k: int) -> _Lin:
+            """Speed of vehicle j at step k: the ego's variable, a belief, or the ego's speed."""
+            if j == self.vehicle or j not in vb:
+                return ev[k]
+            return vb[j][k]
+
+        # ---- cost residuals: sum_r W_r (R_u u + R_e e + R_t theta)^2 ------------------------
+        res: list[_Lin] = []
+        wts: list[float] = []
+        tags: list[int] = []  # -1 always, -2 the reference predecessor, i >= 0 neighbour i
+        self._d_expr: list[_Lin] = []
+        self._g_expr: list[_Lin] = []
+        if self.ref is not None:
+            m = self.n_unheard
+            for k in range(N + 1):
+                d = xb[self.ref][k] - ex[k] - m * ev[k] * tau
+                d.ct[th["one"]] -= lv + m * (ds + lv)
+                self._d_expr.append(d)
+                dd = d - ev[k] * tau
+                dd.ct[th["one"]] -= ds
+                g = dd.copy()
+                g.ct[th["one"]] += prm.eb_threshold_m
+                self._g_expr.append(g)
+            for k in range(1, N + 1):
+                dd = self._g_expr[k].copy()
+                dd.ct[th["one"]] -= prm.eb_threshold_m
+                res.append(dd)
+                wts.append(prm.q_gap_error)
+                tags.append(-2)
+                res.append(vb[self.ref][k] - ev[k])
+                wts.append(prm.q_speed_diff)
+                tags.append(-2)
+        for k in range(1, N + 1):
+            res.append(ea[k])
+            wts.append(prm.q_accel)
+            tags.append(-1)
+        for i in self.in_neighbors:
+            tag = -2 if i == self.ref else i
+            for k in range(1, N + 1):
+                if i < self.vehicle:
+                    r = xb[i][k] - ex[k]
+                    chain = range(i + 1, self.vehicle + 1)
+                else:
+                    r = ex[k] - xb[i][k]
+                    chain = range(self.vehicle + 1, i + 1)
+                for j in chain:
+                    r = r - speed_of(j, k) * tau
+                    r.ct[th["one"]] -= ds + lv
+                res.append(r)
+                wts.append(prm.c_gap)
+                tags.append(tag)
+                res.append(vb[i][k] - ev[k])
+                wts.append(prm.c_speed)
+                tags.append(tag)
+        for k in range(N):
+            r = lin()
+            r.cu[k] = 1.0
+            if k == 0:
+                r.ct[th["uprev"]] = -1.0
+            else:
+                r.cu[k - 1] = -1.0
+            res.append(r)
+            wts.append(prm.input_rate_weight)
+            tags.append(-1)
+        self._R = np.array([np.r_[r.cu, r.ce] for r in res])  # (n_res, N + G)
+        self._Rt = np.array([r.ct for r in res])  # (n_res, n_t)
+        self._w_base = np.array(wts)
+        self._tags = np.array(tags)
+        self._w = self._w_base.copy()
+        self._active_key: tuple | None = None
+        self._P_unit = np.zeros((N + Gn, N + Gn))
+
+        # ---- constraint rows: lo <= Lu u + Le e + Ls s + Ld delta + Lt theta <= hi ------------
+        rows: list[_Lin] = []
+        lo: list[float] = []
+        hi: list[float] = []
+        kinds: list[str] = []
+        ds_coef: list[float] = []
+        dsv_coef: list[float] = []
+        self._row_slices: dict[str, np.ndarray] = {}
+
+        def add(kind: str, e_: _Lin, lo_: float, hi_: float, s_coef: float = 0.0,
+                sv_coef: float = 0.0) -> int:
+            rows.append(e_)
+            lo.append(lo_)
+            hi.append(hi_)
+            kinds.append(kind)
+            ds_coef.append(s_coef)
+            dsv_coef.append(sv_coef)
+            return len(rows) - 1
+
+        def block(kind: str, idx: list[int]) -> None:
+            self._row_slices[kind] = np.array(idx, dtype=int)
+
+        amin, amax = prm.accel_min_mps2, prm.accel_max_mps2
+        umin, umax = prm.input_min_mps2, prm.input_max_mps2
+        block("accel", [add("accel", ea[k], amin, amax) for k in range(1, N + 1)])
+        block("speed", [add("speed", ev[k], 0.0, prm.speed_max_mps, sv_coef=1.0)
+                        for k in range(1, N + 1)])
+        if self.ref is not None:
+            block("gap", [add("gap", self._d_expr[k], 0.0, _INF, 1.0) for k in range(1, N + 1)])
+            block("mode_e_lo", [add("mode_e_lo", self._g_expr[k], 0.0, _INF)
+                                for k in range(1, N)])
+            block("mode_e_hi", [add("mode_e_hi", self._g_expr[k], -_INF, 0.0)
+                                for k in range(1, N)])
+        else:
+            for kind in ("gap", "mode_e_lo", "mode_e_hi"):
+                block(kind, [])
+        vthr = prm.moving_speed_mps
+        block("mode_v_hi", [add("mode_v_hi", ev[k], -_INF, vthr) for k in range(1, N)])
+        block("mode_v_lo", [add("mode_v_lo", ev[k], vthr, _INF) for k in range(1, N)])
+        eb_rows = []
+        for k in range(N):
+            e_ = lin()
+            e_.cu[k] = 1.0
+            eb_rows.append(add("eb", e_, -_INF, umin + 2.0 * (umax - umin)))
+        block("eb", eb_rows)
+        up, dn = [], []
+        for k in range(N):
+            e_ = lin()
+            e_.cu[k] = 1.0
+            if k == 0:
+                e_.ct[th["uprev"]] = -1.0
+            else:
+                e_.cu[k - 1] = -1.0
+            up.append(add("comfort_hi", e_, -_INF, ts * umax))
+            dn.append(add("comfort_lo", e_.copy(), ts * umin, _INF))
+        block("comfort_hi", up)
+        block("comfort_lo", dn)
+        self._L = np.array([np.r_[r.cu, r.ce] for r in rows])  # (m, N + G)
+        self._Lt = np.array([r.ct for r in rows])
+        self._lo = np.array(lo)
+        self._hi = np.array(hi)
+        self._s_coef = np.array(ds_coef)
+        self._sv_coef = np.array(dsv_coef)
+        self.m_core = len(rows)
+        # sides of each row that can ever be finite (the export's fixed row structure)
+        self._has_lo = np.isfinite(self._lo)
+        self._has_hi = np.isfinite(self._hi)
+
+        # ---- the internal node problem (core + epigraph t), preallocated -------------------
+        self.it = np.arange(nc, nc + Gn)
+        n_int = nc + Gn
+        n_epi = Gn * (M - 1)
+        m_int = self.m_core + 1 + n_epi
+        self.i_chance = self.m_core
+        Pm = np.zeros((n_int, n_int), order="F")
+        Gm = np.zeros((m_int, n_int), order="F")
+        hl = np.full(m_int, -_INF)
+        hu = np.full(m_int, _INF)
+        lbv = np.zeros(n_int)
+        ubv = np.zeros(n_int)
+        cv = np.zeros(n_int)
+        # static parts of G: u/e columns are written per tick; s and delta columns here
+        Gm[: self.m_core, self.i_s] = self._s_coef
+        Gm[: self.m_core, self.i_sv] = self._sv_coef
+        eb = self._row_slices["eb"]
+        Gm[eb, self.ide] = umax - umin
+        Gm[eb, self.idv] = umax - umin
+        Gm[self.i_chance, self.it] = 1.0
+        hu[self.i_chance] = self.budget
+        slopes = np.diff(self.neg_log_p) / np.diff(self.grid)
+        for k in range(Gn):
+            for mseg in range(M - 1):
+                r = self.m_core + 1 + k * (M - 1) + mseg
+                Gm[r, self.it[k]] = 1.0
+                Gm[r, self.ie[k]] = -slopes[mseg]
+                hl[r] = self.neg_log_p[mseg] - slopes[mseg] * self.grid[mseg]
+        cv[self.it] = prm.prob_weight
+        Pm[self.i_s, self.i_s] = 2.0 * prm.slack_weight
+        cv[self.i_s] = prm.slack_linear_weight
+        Pm[self.i_sv, self.i_sv] = 2.0 * prm.slack_weight
+        cv[self.i_sv] = prm.slack_linear_weight
+        lbv[self.iu], ubv[self.iu] = umin, umax
+        lbv[self.ie], ubv[self.ie] = self.grid[0], self.grid[-1]
+        lbv[self.i_s], ubv[self.i_s] = 0.0, _INF
+        lbv[self.i_sv], ubv[self.i_sv] = 0.0, _INF
+        lbv[self.ide], ubv[self.ide] = 0.0, 1.0
+        lbv[self.idv], ubv[self.idv] = 0.0, 1.0
+        lbv[self.it], ubv[self.it] = float(self.neg_log_p.min()), float(self.neg_log_p.max())
+        integer = np.r_[self.ide, self.idv]
+        events = EventBlock(e_index=self.ie.copy(), t_index=self.it.copy(),
+                            grid=self.grid.copy(), neg_log_p=self.neg_log_p.copy())
+        self.qp = NodeProblem(P=Pm, c=cv, G=Gm, hl=hl, hu=hu, lb=lbv, ub=ubv,
+                              integer=integer, events=events)
+        self._uv = np.r_[self.iu, self.ie]
+        self._sigma = np.zeros(Gn)
+        self._scale = np.ones(N + Gn)
+        self._r0 = np.zeros(len(res))
+        self._tick: TickData | None = None
+        self._lt = np.zeros(self.m_core)
+
+    # ------------------------------------------------------------------------------------------
+    # per tick
+    # ------------------------------------------------------------------------------------------
+
+    def update(self, v_mps: float, a_mps2: float, u_prev_mps2: float, x_m: float,
+               beliefs: dict[int, Belief] | None) -> TickData:
+        """Write one tick's data into the preallocated problem.
+
+        Parameters
+        ----------
+        v_mps, a_mps2 : float
+            The ego's speed and acceleration as the model should start from.
+        u_prev_mps2 : float
+            The input applied over the previous period (comfort bound at k = 0).
+        x_m : float
+            The ego's absolute position (beliefs are made ego-relative with it).
+        beliefs : mapping of int to Belief
+            Beliefs per in-neighbour; a missing one or ``source == "none"`` drops that
+            neighbour's terms this tick (for the reference predecessor: its gap, modes and
+            events as well).
+
+        Returns
+        -------
+        TickData
+        """
+        prm = self.params
+        N, Gn = self.N, self.G
+        ts = prm.step_s
+        beliefs = beliefs or {}
+        theta = self._theta
+        theta[1], theta[2], theta[3] = v_mps, a_mps2, u_prev_mps2
+        ref_b = beliefs.get(self.ref) if self.ref is not None else None
+        ref_active = ref_b is not None and ref_b.source != "none"
+        if ref_active:
+            theta[4] = ref_b.x_m[0] - x_m
+            theta[self._th_mu] = ref_b.v_mps[: N + 1]
+            sig = np.asarray(ref_b.v_std_mps[:Gn], dtype=float)
+            events_active = bool(np.any(sig > 0.0))
+        else:
+            theta[4] = 0.0
+            theta[self._th_mu] = v_mps
+            sig = np.zeros(Gn)
+            events_active = False
+        self._sigma[:] = sig if events_active else 0.0
+        active = [ref_active]
+        for i in self.others:
+            b = beliefs.get(i)
+            i0, iv = self._th_nb[i]
+            ok = b is not None and b.source != "none"
+            active.append(ok)
+            if b is not None:
+                theta[i0] = b.x_m[0] - x_m
+                theta[iv] = b.v_mps[: N + 1]
+            else:
+                theta[i0] = 0.0
+                theta[iv] = v_mps
+        key = tuple(active)
+        if key != self._active_key:
+            w = self._w_base.copy()
+            if not ref_active:
+                w[self._tags == -2] = 0.0
+            for i, ok in zip(self.others, active[1:], strict=True):
+                if not ok:
+                    w[self._tags == i] = 0.0
+            self._w = w
+            self._P_unit = 2.0 * (self._R.T * w) @ self._R
+            self._active_key = key
+
+        qp = self.qp
+        scale = self._scale
+        scale[N:] = self._sigma
+        uv = self._uv
+        # cost
+        r0 = self._Rt @ theta
+        self._r0 = r0
+        Pc = self._P_unit * np.outer(scale, scale)
+        qp.P[np.ix_(uv, uv)] = Pc
+        qp.c[uv] = scale * (2.0 * (self._R.T @ (self._w * r0)))
+        self._const = float(self._w @ (r0 * r0))
+        # constraint rows
+        lt = self._Lt @ theta
+        self._lt = lt
+        Ls = self._L * scale
+        m = self.m_core
+        qp.G[:m, uv] = Ls
+        hl = self._lo - lt
+        hu = self._hi - lt
+
+        # bounds and presolve
+        lb, ub = qp.lb, qp.ub
+        umin, umax = prm.input_min_mps2, prm.input_max_mps2
+        if events_active:
+            lb[self.ie], ub[self.ie] = self.grid[0], self.grid[-1]
+            lb[self.it] = float(self.neg_log_p.min())
+            ub[self.it] = float(self.neg_log_p.max())
+        else:
+            lb[self.ie] = ub[self.ie] = 0.0
+            lb[self.it] = ub[self.it] = float(self.neg_log_p[self.M // 2])
+        box_lo = lb[uv]
+        box_hi = ub[uv]
+        # ego interval propagation (valid on the feasible set: a, v clipped to their bounds)
+        x_lo, x_hi, v_lo, v_hi = self._intervals(v_mps, a_mps2)
+        vthr = prm.moving_speed_mps
+        # moving guard
+        dv0 = 1 if v_mps > vthr else 0
+        lb[self.idv[0]] = ub[self.idv[0]] = dv0
+        Lv = Ls[self._row_slices["mode_v_hi"]]
+        aff_lo, aff_hi = _affine_bounds(Lv, lt[self._row_slices["mode_v_hi"]], box_lo, box_hi)
+        vl = np.maximum(v_lo[1:N], aff_lo)
+        vh = np.minimum(v_hi[1:N], aff_hi)
+        Mh = np.maximum(vh - vthr, 0.0)
+        ml = np.minimum(vl - vthr, 0.0)
+        rh, rl = self._row_slices["mode_v_hi"], self._row_slices["mode_v_lo"]
+        qp.G[rh, self.idv[1:]] = -Mh
+        qp.G[rl, self.idv[1:]] = ml
+        hl[rl] = ml + vthr - lt[rl]
+        hu[rh] = vthr - lt[rh]
+        for k in range(1, N):
+            fixed = True
+            if vl[k - 1] > vthr:
+                lb[self.idv[k]] = ub[self.idv[k]] = 1.0
+            elif vh[k - 1] < vthr:
+                lb[self.idv[k]] = ub[self.idv[k]] = 0.0
+            else:
+                lb[self.idv[k]], ub[self.idv[k]] = 0.0, 1.0
+                fixed = False
+            if fixed:  # the mode rows are implied by the bounds that fixed the mode
+                hu[rh[k - 1]] = _INF
+                hl[rl[k - 1]] = -_INF
+        # emergency-braking mode
+        if ref_active:
+            g0 = self._g0(theta)
+            de0 = 1 if g0 <= 0.0 else 0
+            rlo, rhi = self._row_slices["mode_e_lo"], self._row_slices["mode_e_hi"]
+            Lg = Ls[rlo]
+            glo, ghi = _affine_bounds(Lg, lt[rlo], box_lo, box_hi)
+            # interval bound: g = x_p - x - (1 + m) tau v - const
+            cm = (1 + self.n_unheard) * prm.headway_s
+            xp_mean = theta[4] + ts * np.r_[0.0, np.cumsum(theta[self._th_mu][:N])]
+            xp_spread = ts * np.r_[0.0, np.cumsum(np.abs(self._sigma) * self.grid[-1])]
+            const = (prm.length_m + self.n_unheard * (prm.standstill_m + prm.length_m)
+                     + prm.standstill_m - prm.eb_threshold_m)
+            gh_int = xp_mean + xp_spread - x_lo - cm * v_lo - const
+            gl_int = xp_mean - xp_spread - x_hi - cm * v_hi - const
+            ghi = np.minimum(ghi, gh_int[1:N])
+            glo = np.maximum(glo, gl_int[1:N])
+            Mh = np.maximum(ghi, 0.0)
+            ml = np.minimum(glo, 0.0)
+            qp.G[rlo, self.ide[1:]] = -ml
+            qp.G[rhi, self.ide[1:]] = Mh
+            hu[rhi] = Mh - lt[rhi]
+            lb[self.ide[0]] = ub[self.ide[0]] = de0
+            for k in range(1, N):
+                fixed = True
+                if ghi[k - 1] < 0.0:
+                    lb[self.ide[k]] = ub[self.ide[k]] = 1.0
+                elif glo[k - 1] > 0.0:
+                    lb[self.ide[k]] = ub[self.ide[k]] = 0.0
+                else:
+                    lb[self.ide[k]], ub[self.ide[k]] = 0.0, 1.0
+                    fixed = False
+                if fixed:  # implied by the bounds that fixed the mode
+                    hl[rlo[k - 1]] = -_INF
+                    hu[rhi[k - 1]] = _INF
+        else:
+            de0 = 0
+            lb[self.ide] = ub[self.ide] = 0.0
+            for kind in ("gap", "mode_e_lo", "mode_e_hi"):
+                r = self._row_slices[kind]
+                hl[r] = -_INF
+                hu[r] = _INF
+        # comfort rows, relaxed by delta_e
+        du_max = umax - umin
+        mup = np.full(N, max(0.0, du_max - ts * umax))
+        mdn = np.full(N, max(0.0, ts * umin + du_max))
+        mup[0] = max(0.0, umax - u_prev_mps2 - ts * umax)
+        mdn[0] = max(0.0, ts * umin - (umin - u_prev_mps2))
+        # while moving, EB mode means u = u_min: the upper comfort bound then holds by itself,
+        # so it needs no relaxation (exact, and a much tighter relaxation)
+        mup[lb[self.idv] == 1.0] = 0.0
+        qp.G[self._row_slices["comfort_hi"], self.ide] = -mup
+        qp.G[self._row_slices["comfort_lo"], self.ide] = mdn
+        qp.hl[:m] = hl
+        qp.hu[:m] = hu
+        self._tick = TickData(v0_mps=float(v_mps), a0_mps2=float(a_mps2),
+                              u_prev_mps2=float(u_prev_mps2), ref_active=ref_active,
+                              events_active=events_active, delta_e0=int(de0),
+                              delta_v0=int(dv0))
+        return self._tick
+
+    def _g0(self, theta: np.ndarray) -> float:
+        g = self._g_expr[0]
+        return float(g.ct @ theta)
+
+    def _intervals(self, v0: float, a0: float) -> tuple[np.ndarray, ...]:
+        """Interval bounds of the ego's x and v over k = 0..N on the feasible set (a clipped to its
+        hard bounds, v to v_max; v >= 0 is soft)."""
+        prm = self.params
+        N, ts = self.N, prm.step_s
+        f = prm.driveline_bandwidth_per_s
+        x_lo = np.zeros(N + 1)
+        x_hi = np.zeros(N + 1)
+        v_lo = np.zeros(N + 1)
+        v_hi = np.zeros(N + 1)
+        v_lo[0] = v_hi[0] = v0
+        al = ah = a0
+        c1 = 1.0 - ts * f
+        umin, umax = prm.input_min_mps2, prm.input_max_mps2
+        for k in range(N):
+            x_lo[k + 1] = x_lo[k] + ts * v_lo[k]
+            x_hi[k + 1] = x_hi[k] + ts * v_hi[k]
+            # v >= 0 is soft (slack s_v): no clipping from below
+            vl = min(v_lo[k] + ts * al, prm.speed_max_mps)
+            vh = min(v_hi[k] + ts * ah, prm.speed_max_mps)
+            v_lo[k + 1], v_hi[k + 1] = min(vl, vh), max(vl, vh)
+            if c1 >= 0.0:
+                al2, ah2 = c1 * al + ts * f * umin, c1 * ah + ts * f * umax
+            else:
+                al2, ah2 = c1 * ah + ts * f * umin, c1 * al + ts * f * umax
+            al = min(max(al2, prm.accel_min_mps2), prm.accel_max_mps2)
+            ah = max(min(ah2, prm.accel_max_mps2), prm.accel_min_mps2)
+        return x_lo, x_hi, v_lo, v_hi
+
+    # ------------------------------------------------------------------------------------------
+    # views of the solution and the export
+    # ------------------------------------------------------------------------------------------
+
+    @property
+    def tick(self) -> TickData:
+        """The data of the last :meth:`update`."""
+        if self._tick is None:
+            raise RuntimeError("update() has not been called")
+        return self._tick
+
+    @property
+    def constant(self) -> float:
+        """The cost's constant dropped from ``objective`` at the last update."""
+        return self._const
+
+    def rollout(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The ego's relative positions, speeds and accelerations at k = 1..N for a solution.
+
+        Parameters
+        ----------
+        x : ndarray
+            A solution in the export's (or the internal problem's) variable order.
+        """
+        u = np.asarray(x)[self.iu]
+        t = self._tick
+        s0 = np.array([0.0, t.v0_mps, t.a0_mps2])
+        traj = self._Su[1:] @ u + self._S0[1:] @ s0
+        return traj[:, 0], traj[:, 1], traj[:, 2]
+
+    def export(self) -> MIQP:
+        """The plain one-hot MIQP of the current tick (variables: core, then w)."""
+        qp = self.qp
+        nc, Gn, M = self.n_core, self.G, self.M
+        n = nc + Gn * M
+        iw = nc + np.arange(Gn * M).reshape(Gn, M)
+        P = np.zeros((n, n))
+        P[:nc, :nc] = qp.P[:nc, :nc]
+        c = np.zeros(n)
+        c[:nc] = qp.c[:nc]
+        c[iw] = self.params.prob_weight * self.neg_log_p[None, :]
+        # equalities: one-hot and link e_k = c' w_k
+        A = np.zeros((2 * Gn, n))
+        b = np.zeros(2 * Gn)
+        for k in range(Gn):
+            A[k, iw[k]] = 1.0
+            b[k] = 1.0
+            A[Gn + k, self.ie[k]] = 1.0
+            A[Gn + k, iw[k]] = -self.grid
+        # inequalities: every side of a core row that can be finite, then the chance row
+        m = self.m_core
+        Gc = qp.G[:m, :nc]
+        hi_rows = np.flatnonzero(self._has_hi)
+        lo_rows = np.flatnonzero(self._has_lo)
+        Gx = np.zeros((len(hi_rows) + len(lo_rows) + 1, n))
+        h = np.zeros(Gx.shape[0])
+        Gx[: len(hi_rows), :nc] = Gc[hi_rows]
+        h[: len(hi_rows)] = qp.hu[hi_rows]
+        o = len(hi_rows)
+        Gx[o: o + len(lo_rows), :nc] = -Gc[lo_rows]
+        h[o: o + len(lo_rows)] = -qp.hl[lo_rows]
+        Gx[-1, iw] = self.neg_log_p[None, :]
+        h[-1] = self.budget
+        lb = np.zeros(n)
+        ub = np.ones(n)
+        lb[:nc] = qp.lb[:nc]
+        ub[:nc] = qp.ub[:nc]
+        if not self._tick.events_active:
+            lb[iw] = 0.0
+            ub[iw] = 0.0
+            lb[iw[:, M // 2]] = ub[iw[:, M // 2]] = 1.0
+        integer = np.r_[self.ide, self.idv, iw.ravel()]
+        extras = {"event_groups": iw, "event_grid": self.grid.copy(),
+                  "event_link": self.ie.copy(), "constant": np.array(self._const)}
+        return MIQP(P=P, c=c, A_eq=A, b_eq=b, G=Gx, h=h, lb=lb, ub=ub, integer=integer,
+                    extras=extras)
+
+    def to_export(self, x_int: np.ndarray) -> np.ndarray:
+        """Map an internal-problem solution to the export's variable order (w one-hot)."""
+        nc, Gn, M = self.n_core, self.G, self.M
+        out = np.zeros(nc + Gn * M)
+        out[:nc] = x_int[:nc]
+        e = x_int[self.ie]
+        j = np.abs(e[:, None] - self.grid[None, :]).argmin(axis=1)
+        out[nc + np.arange(Gn) * M + j] = 1.0
+        out[self.ie] = self.grid[j]
+        return out
+
+    def chance_log_prob(self, x_export: np.ndarray) -> float:
+        """ln pi(w) of an export solution."""
+        w = np.asarray(x_export)[self.n_core:].reshape(self.G, self.M)
+        return float(-(w * self.neg_log_p[None, :]).sum())
+
+
+def _affine_bounds(L: np.ndarray, const: np.ndarray, lo: np.ndarray,
+                   hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of ``L z + const`` over the box ``lo <= z <= hi``."""
+    Lp = np.maximum(L, 0.0)
+    Ln = np.minimum(L, 0.0)
+    return const + Lp @ lo + Ln @ hi, const + Lp @ hi + Ln @ lo

@@ -1,0 +1,173 @@
+"""The paper's follower controller: the hybrid stochastic MPC solved by our branch-and-bound.
+
+:class:`SMPCController` builds the follower's MIQP once (:class:`cosim.control.mld.FollowerMLD`)
+and a persistent :class:`cosim.control.bnb.BranchAndBound` on it; every tick writes the tick's
+data into the preallocated problem and solves it exactly. A tick that cannot be solved (solver
+failure, infeasible despite the slacks, node limit without an incumbent) applies ``u_min``,
+returns ``solved=False`` and is counted; a tick never raises.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from .base import Command, Observation, euler_rollout
+from .bnb import BranchAndBound, daqp_available
+from .mld import FollowerMLD, MLDParams
+
+__all__ = ["SMPCController", "make_smpc", "mld_params", "STATUS_CODES"]
+
+STATUS_CODES: dict[str, float] = {"optimal": 0.0, "node_limit": 1.0, "inexact": 2.0,
+                                  "infeasible": 3.0, "error": 4.0}
+"""``Command.info["status"]`` codes (info values are floats)."""
+
+_USABLE = ("optimal", "node_limit", "inexact")
+
+
+class SMPCController:
+    """One follower's hybrid stochastic MPC (paper eqs. MPC_prob, multi_cost).
+
+    Parameters
+    ----------
+    vehicle : int
+        The ego's id (>= 1).
+    in_neighbors : tuple of int
+        Sorted ids of the vehicles it hears.
+    params : MLDParams, optional
+        The MIQP's parameters (default: the paper's).
+    node_limit : int
+        Branch-and-bound node limit per tick (the best incumbent is applied and flagged).
+    node_solver : {"piqp", "daqp"}
+        QP solver at the nodes; ``daqp`` falls back to ``piqp`` when DAQP is not installed.
+
+    Attributes
+    ----------
+    failures : int
+        Ticks that could not be solved (``u_min`` applied).
+    node_limit_hits : int
+        Ticks that hit the node limit.
+    ticks : int
+        Ticks so far.
+    """
+
+    def __init__(self, vehicle: int, in_neighbors: tuple[int, ...],
+                 params: MLDParams | None = None, *, node_limit: int = 5000,
+                 node_solver: str = "piqp"):
+        params = params if params is not None else MLDParams()
+        if node_solver == "daqp" and not daqp_available():
+            node_solver = "piqp"
+        self.vehicle = int(vehicle)
+        self.params = params
+        self.mld = FollowerMLD(vehicle, tuple(in_neighbors), params)
+        self.bnb = BranchAndBound(self.mld.qp, node_solver=node_solver, node_limit=node_limit)
+        self.node_solver = node_solver
+        self.failures = 0
+        self.node_limit_hits = 0
+        self.ticks = 0
+        self.last_result: Any = None
+
+    def tick(self, obs: Observation) -> Command:
+        """Solve this tick's MIQP and return u(0), the plan and diagnostics."""
+        prm = self.params
+        ts = prm.step_s
+        self.ticks += 1
+        t0 = time.perf_counter()
+        v0 = max(float(obs.v_mps), 0.0)
+        a0 = float(obs.a_mps2)
+        # a stopped (or stopping) vehicle does not keep decelerating: the plant holds v >= 0
+        if v0 + ts * a0 < 0.0:
+            a0 = -v0 / ts
+        td = None
+        res = None
+        try:
+            td = self.mld.update(v0, a0, float(obs.u_prev_mps2), float(obs.x_m), obs.beliefs)
+            res = self.bnb.solve()
+        except Exception as exc:  # a tick must never raise in a run
+            res = None
+            err = repr(exc)
+        else:
+            err = ""
+        self.last_result = res
+        status = res.status if res is not None else "error"
+        events = float(td.events_active) if td is not None else 0.0
+        eb = bool(td is not None and td.delta_e0 == 1 and td.delta_v0 == 1)
+        info: dict[str, float] = {
+            "nodes": float(res.nodes if res is not None else 0),
+            "qp_solves": float(res.qp_solves if res is not None else 0),
+            "solve_time_s": float(time.perf_counter() - t0),
+            "status": STATUS_CODES.get(status, 4.0),
+            "node_limit": 1.0 if status == "node_limit" else 0.0,
+            "events_active": events,
+        }
+        if status == "node_limit":
+            self.node_limit_hits += 1
+        if res is None or res.x is None or status not in _USABLE:
+            self.failures += 1
+            info["failures"] = float(self.failures)
+            u = np.full(prm.horizon_steps, prm.input_min_mps2)
+            xs, vs, as_ = euler_rollout(float(obs.x_m), v0, a0, u, ts,
+                                        prm.driveline_bandwidth_per_s)
+            vs = np.maximum(vs, 0.0)
+            xs = _positions(float(obs.x_m), v0, vs, ts)
+            if err:
+                info["exception"] = 1.0
+            return Command(u_mps2=float(prm.input_min_mps2), plan_v_mps=vs, plan_a_mps2=as_,
+                           plan_x_m=xs, eb=eb, solved=False, info=info)
+        x = res.x
+        u0 = float(np.clip(x[self.mld.iu[0]], prm.input_min_mps2, prm.input_max_mps2))
+        _, vs, as_ = self.mld.rollout(x)
+        vs = np.maximum(vs, 0.0)
+        xs = _positions(float(obs.x_m), v0, vs, ts)
+        info["slack_gap_m"] = float(x[self.mld.i_s])
+        info["slack_speed_mps"] = float(x[self.mld.i_sv])
+        return Command(u_mps2=u0, plan_v_mps=vs, plan_a_mps2=as_, plan_x_m=xs, eb=eb,
+                       solved=True, info=info)
+
+
+def _positions(x0_m: float, v0_mps: float, plan_v_mps: np.ndarray, ts: float) -> np.ndarray:
+    """Forward-Euler positions at k = 1..N from the speeds at k = 0..N-1."""
+    v = np.r_[v0_mps, plan_v_mps[:-1]]
+    return x0_m + ts * np.cumsum(v)
+
+
+def mld_params(scenario: Any) -> MLDParams:
+    """Map a :class:`cosim.config.Scenario` onto :class:`MLDParams`."""
+    pl = scenario.platoon
+    sm = scenario.controller.smpc
+    return MLDParams(
+        horizon_steps=int(scenario.controller.horizon_steps),
+        step_s=float(scenario.timing.control_period_s),
+        length_m=pl.length_m, standstill_m=pl.standstill_m, headway_s=pl.headway_s,
+        eb_threshold_m=pl.eb_threshold_m,
+        driveline_bandwidth_per_s=pl.driveline_bandwidth_per_s,
+        accel_min_mps2=pl.accel_min_mps2, accel_max_mps2=pl.accel_max_mps2,
+        input_min_mps2=pl.input_min_mps2, input_max_mps2=pl.input_max_mps2,
+        speed_max_mps=pl.speed_max_mps,
+        prob_weight=sm.prob_weight, chance_level_per_step=sm.chance_level_per_step,
+        q_gap_error=sm.q_gap_error, q_speed_diff=sm.q_speed_diff, q_accel=sm.q_accel,
+        c_gap=sm.c_gap, c_speed=sm.c_speed, slack_weight=sm.slack_weight,
+        slack_linear_weight=getattr(sm, "slack_linear_weight", 1e3),
+        input_rate_weight=sm.input_rate_weight, event_grid_points=sm.event_grid_points,
+        event_grid_span_sigma=sm.event_grid_span_sigma)
+
+
+def make_smpc(scenario: Any, vehicle: int, in_neighbors: tuple[int, ...]) -> SMPCController:
+    """The follower controller of ``vehicle`` for a scenario.
+
+    Parameters
+    ----------
+    scenario : cosim.config.Scenario
+        Uses ``controller.smpc``, ``controller.horizon_steps``, ``platoon`` and
+        ``timing.control_period_s``.
+    vehicle : int
+        The follower's id.
+    in_neighbors : tuple of int
+        The ids it hears (sorted or not).
+    """
+    sm = scenario.controller.smpc
+    return SMPCController(int(vehicle), tuple(sorted(int(i) for i in in_neighbors)),
+                          mld_params(scenario), node_limit=int(sm.node_limit),
+                          node_solver=str(sm.node_solver))
