@@ -8,6 +8,7 @@
 
 from .config import ConfigError, Scenario
 from .simulate import run
+from .sweep import Study, merge, run_study
 
 __version__ = "0.1.0"
-__all__ = ["Scenario", "ConfigError", "run", "__version__"]
+__all__ = ["Scenario", "ConfigError", "run", "Study", "run_study", "merge", "__version__"]

@@ -1,4 +1,4 @@
-"""Command line: ``cosim run | config | topologies | bench``.
+"""Command line: ``cosim run | config | topologies | sweep | merge | plot | bench``.
 
 Exit status: 0 on success, 2 on invalid input (one line naming the key or file and what is
 wrong), 1 on anything else.
@@ -91,6 +91,44 @@ def _cmd_bench(args) -> int:
     return run_bench(args.what, args.options, out=args.out, quick=args.quick)
 
 
+def _cmd_plot(args) -> int:
+    import pandas as pd
+
+    from . import plot
+
+    def need(folder: str, name: str) -> Path:
+        path = Path(folder) / name
+        if not path.exists():
+            raise ConfigError(f"{path}: not found (is {folder} a cosim output folder?)", folder)
+        return path
+
+    if args.what == "platoon":
+        fig = plot.platoon_figure(pd.read_csv(need(args.inputs[0], "timeseries.csv")),
+                                  args.title)
+    elif args.what == "eb-zoom":
+        labels = args.label or [Path(i).name for i in args.inputs]
+        if len(labels) != len(args.inputs):
+            raise ConfigError("--label: give one label per input folder", "--label")
+        lo, hi = (float(v) for v in args.window.split(","))
+        fig = plot.eb_zoom_figure({lab: pd.read_csv(need(i, "timeseries.csv"))
+                                   for lab, i in zip(labels, args.inputs, strict=True)},
+                                  (lo, hi))
+    elif args.what == "prediction":
+        fig = plot.prediction_error_figure(pd.read_csv(need(args.inputs[0], "predictions.csv")))
+    else:
+        m = pd.read_csv(need(args.inputs[0], "metrics.csv"))
+        for col in (args.x, args.group):
+            if col and col not in m.columns:
+                raise ConfigError(f"--x/--group: column {col!r} not in the merged metrics "
+                                  f"(columns: {', '.join(m.columns)})", col)
+        if args.what == "eb-vs-per":
+            fig = plot.eb_vs_per_figure(m, args.x, args.group, args.metric)
+        else:
+            fig = plot.metric_vs_axis_figure(m, args.x, args.group or None, args.metric)
+    print(f"wrote {plot.save(fig, args.out)}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cosim", description="CACC platoon network/control "
                                 "co-simulator (SimPy + hybrid stochastic MPC).")
@@ -127,6 +165,24 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("-o", "--option", dest="options", action="append", default=[],
                    metavar="KEY=VALUE", help="benchmark option, e.g. -o repeats=9 (repeatable)")
     b.set_defaults(func=_cmd_bench)
+
+    from .sweep import add_commands
+
+    add_commands(sub)
+
+    pl = sub.add_parser("plot", help="the paper's figures (PNG) from run or merged results")
+    pl.add_argument("what", choices=("platoon", "eb-zoom", "eb-vs-per", "prediction",
+                                     "metric"))
+    pl.add_argument("inputs", nargs="+", help="run folders (timeseries/predictions) or a "
+                    "merged study folder (metrics)")
+    pl.add_argument("--out", required=True, help="PNG file to write")
+    pl.add_argument("--label", action="append", default=[], help="panel labels (eb-zoom)")
+    pl.add_argument("--window", default="17,28", help="eb-zoom time window, s (default 17,28)")
+    pl.add_argument("--x", default="channel.per", help="x axis column (eb-vs-per, metric)")
+    pl.add_argument("--group", default="topology.r", help="line grouping column")
+    pl.add_argument("--metric", default="eb_duration_s", help="metric to plot")
+    pl.add_argument("--title", default="", help="figure title")
+    pl.set_defaults(func=_cmd_plot)
     return p
 
 
