@@ -157,7 +157,8 @@ _OK, _INFEASIBLE, _FAILED = 0, 1, 2
 class _PIQPNodes:
     """PIQP's dense solver set up once on a problem; per node only the bounds change."""
 
-    def __init__(self, prob: NodeProblem, eps: float):
+    def __init__(self, prob: NodeProblem, eps: float, primal_inf: float = 1e-9,
+                 max_iter: int = 200):
         self.prob = prob
         s = piqp.DenseSolver()
         st = s.settings
@@ -167,9 +168,9 @@ class _PIQPNodes:
         st.eps_duality_gap_rel = eps * 1e-1
         # PIQP's default (1e-4) declared feasible nodes infeasible; much tighter (1e-12) let
         # infeasible nodes run into the iteration limit
-        st.eps_primal_inf = 1e-9
+        st.eps_primal_inf = primal_inf
         st.eps_dual_inf = 1e-9
-        st.max_iter = 200
+        st.max_iter = max_iter
         self.solver = s
         self._setup = False
         self.stale = True
@@ -274,6 +275,11 @@ class _Search:
         self.rel_gap = rel_gap
         self.abs_gap = abs_gap
         self._piqp = _PIQPNodes(prob, eps)
+        # second opinion when a node runs into PIQP's iteration limit (in practice: infeasible
+        # nodes whose certificate the strict tolerance does not accept): looser infeasibility
+        # tolerance, more iterations; set up only when first needed
+        self._eps = eps
+        self._piqp2: _PIQPNodes | None = None
         self._daqp = _DAQPNodes(prob, eps) if node_solver == "daqp" else None
         self._int = np.asarray(prob.integer, dtype=np.int64)
         ev = prob.events
@@ -294,8 +300,19 @@ class _Search:
             nocost = (p.c[ints] == 0.0) & ~np.any(p.P[:, ints] != 0.0, axis=0)
             self._free_bin = ints[binary & nocost]
         self._piqp.stale = True
+        if self._piqp2 is not None:
+            self._piqp2.stale = True
         if self._daqp is not None:
             self._daqp.stale = True
+
+    def _piqp_solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, int]:
+        st, z = self._piqp.solve(lb, ub)
+        if st != _FAILED:
+            return st, z, 1
+        if self._piqp2 is None:
+            self._piqp2 = _PIQPNodes(self.problem, self._eps, primal_inf=1e-7, max_iter=500)
+        st, z = self._piqp2.solve(lb, ub)
+        return st, z, 2
 
     # -- helpers -------------------------------------------------------------------------------
 
@@ -399,13 +416,12 @@ class _Search:
     def _node(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, int]:
         """Solve one node relaxation; returns (status, z, qp solves)."""
         if self._daqp is None:
-            st, z = self._piqp.solve(lb, ub)
-            return st, z, 1
+            return self._piqp_solve(lb, ub)
         st, z = self._daqp.solve(lb, ub)
         if st == _OK:
             return st, z, 1
-        st2, z2 = self._piqp.solve(lb, ub)
-        return st2, z2, 2
+        st2, z2, n2 = self._piqp_solve(lb, ub)
+        return st2, z2, 1 + n2
 
     # -- the search ----------------------------------------------------------------------------
 

@@ -1,0 +1,804 @@
+"""Benchmark of the follower MIQP solvers: our branch-and-bound vs what a user would pick.
+
+Workload: one set of follower MIQPs (a directory of ``.npz`` exports, or, by default, a
+realistic set generated here: a predecessor braking at -4 m/s^2 from 27 m/s, GP-like forecast
+std growing over the horizon 0.1..1.5 m/s, gaps near and below the emergency-braking
+threshold, standstill, fresh plans vs GP beliefs, r = 1 and r = 9; events active in most).
+Every solver runs in this one process, each the way it is best used:
+
+* ``ours-piqp`` / ``ours-daqp``: the controller's path, one persistent
+  :class:`~cosim.control.bnb.BranchAndBound` per follower (vehicle, in-neighbours), the tick's
+  data written into its preallocated problem (``FollowerMLD.update``, timed with the solve);
+* ``ours-generic``: :func:`cosim.control.bnb.solve` on the exported matrices (setup and
+  reformulation per instance);
+* ``gurobipy``: one persistent model per export shape, built once, then per instance its
+  bounds, right-hand sides, changed coefficients and objective updated;
+* ``cvxpy``: one CVXPY problem with Parameters, compiled once, solved with the fastest MIQP
+  solver CVXPY has (GUROBI if licensed, else SCIP);
+* ``scip``: pyscipopt, a model built per instance from the matrices (SCIP has no cheap
+  in-place update of a quadratic objective);
+* ``enumerate``: brute force over every integer assignment, where there are few enough.
+
+Run ``python -m cosim.bench.mpc`` (``--help`` for options).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import piqp
+
+from cosim.control import bnb
+from cosim.control.base import Belief
+from cosim.control.mld import MIQP, FollowerMLD, MLDParams
+
+__all__ = ["Case", "random_case", "build_mld", "apply_case", "case_to_arrays",
+           "case_from_arrays", "generate_instances", "enumerate_miqp", "scip_solve",
+           "GurobiPersistent", "CvxpyParametric", "run_benchmark", "report_markdown", "main"]
+
+_COMMAND = "python -m cosim.bench.mpc"
+
+
+# ----------------------------------------------------------------------------------------------
+# realistic instances
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Case:
+    """One tick of one follower: its id, in-neighbours, own state and beliefs."""
+
+    vehicle: int
+    in_neighbors: tuple[int, ...]
+    x_m: float
+    v_mps: float
+    a_mps2: float
+    u_prev_mps2: float
+    beliefs: dict[int, Belief]
+
+
+def _belief(sender: int, source: str, x0: float, v: np.ndarray, std: np.ndarray,
+            ts: float) -> Belief:
+    x = x0 + ts * np.r_[0.0, np.cumsum(v[:-1])]
+    a = np.r_[np.diff(v) / ts, 0.0]
+    return Belief.create(sender, source, 0.1 if source == "plan" else 0.3, x, v, std, a)
+
+
+def random_case(rng: np.random.Generator, params: MLDParams | None = None, *,
+                events: bool | None = None, r: int | None = None,
+                vehicle: int | None = None) -> Case:
+    """Draw one realistic tick of a follower.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        The only source of randomness.
+    params : MLDParams, optional
+        Horizon, step and spacing policy (default: the paper's).
+    events : bool or None
+        Force the reference predecessor's belief to be a GP forecast (True) or a fresh plan
+        (False); None: a GP forecast with probability 0.7.
+    r : int or None
+        Look-ahead depth (1 or 9, equally likely, when None).
+    vehicle : int or None
+        The ego's id (1..9 when None).
+    """
+    params = params if params is not None else MLDParams()
+    N, ts = params.horizon_steps, params.step_s
+    tau, ds, lv = params.headway_s, params.standstill_m, params.length_m
+    n = int(vehicle if vehicle is not None else rng.integers(1, 10))
+    r = int(r if r is not None else rng.choice([1, 9]))
+    kind = rng.choice(["cruise", "braking", "slow", "standstill", "eb"],
+                      p=[0.2, 0.35, 0.15, 0.1, 0.2])
+    if kind == "cruise":
+        v0, a0 = 27.0 + rng.normal(0.0, 0.5), rng.normal(0.0, 0.3)
+        decel = float(rng.choice([0.0, -4.0], p=[0.6, 0.4]))
+    elif kind == "braking":
+        v0, a0, decel = rng.uniform(2.0, 27.0), rng.uniform(-4.0, -1.0), -4.0
+    elif kind == "slow":
+        v0, a0 = rng.uniform(0.0, 3.0), rng.uniform(-2.0, 0.5)
+        decel = float(rng.choice([0.0, -4.0]))
+    elif kind == "standstill":
+        v0, a0, decel = 0.0, 0.0, -4.0
+    else:
+        v0, a0, decel = rng.uniform(5.0, 27.0), rng.uniform(-4.0, 0.0), -4.0
+    v0 = float(min(max(v0, 0.0), params.speed_max_mps))
+    a0 = float(max(a0, -v0 / ts))
+    u_prev = float(np.clip(a0 + rng.normal(0.0, 0.3), params.input_min_mps2,
+                           params.input_max_mps2))
+    if kind == "eb":
+        gap_err = rng.uniform(-3.0, 0.0)
+    elif kind == "standstill":
+        gap_err = rng.uniform(-1.0, 0.5)
+    else:
+        gap_err = rng.choice([rng.uniform(-1.0, 0.0), rng.uniform(-0.5, 2.0)])
+    if events is None:
+        events = bool(rng.random() < 0.7)
+    x_ego = float(rng.uniform(0.0, 1000.0))
+    beliefs: dict[int, Belief] = {}
+    k = np.arange(N + 1)
+    x_ahead, v_ahead = x_ego, v0
+    for j in range(n - 1, max(-1, n - r - 1), -1):
+        vj0 = max(0.0, v_ahead + rng.normal(0.0, 0.7) + (0.5 if kind == "eb" else 0.0))
+        if kind == "standstill":
+            vj0 = 0.0
+        gap = tau * v_ahead + ds + (gap_err if j == n - 1 else rng.normal(0.0, 0.5))
+        x_ahead = x_ahead + lv + max(gap, 0.3)
+        v = np.maximum(vj0 + decel * ts * k, 0.0)
+        if j == n - 1 and events:
+            std = np.linspace(0.1, 1.5, N + 1) * rng.uniform(0.5, 1.0)
+            src = "gp"
+        else:
+            std, src = np.zeros(N + 1), "plan"
+        beliefs[j] = _belief(j, src, x_ahead, v, std, ts)
+        v_ahead = vj0
+    return Case(vehicle=n, in_neighbors=tuple(range(max(0, n - r), n)), x_m=x_ego, v_mps=v0,
+                a_mps2=a0, u_prev_mps2=u_prev, beliefs=beliefs)
+
+
+def build_mld(case: Case, params: MLDParams, cache: dict | None = None) -> FollowerMLD:
+    """The (cached) :class:`FollowerMLD` of a case's vehicle and in-neighbours."""
+    key = (case.vehicle, case.in_neighbors, params)
+    if cache is not None and key in cache:
+        return cache[key]
+    mld = FollowerMLD(case.vehicle, case.in_neighbors, params)
+    if cache is not None:
+        cache[key] = mld
+    return mld
+
+
+def apply_case(mld: FollowerMLD, case: Case) -> Any:
+    """Write a case into its MLD; returns the :class:`~cosim.control.mld.TickData`."""
+    return mld.update(case.v_mps, case.a_mps2, case.u_prev_mps2, case.x_m, case.beliefs)
+
+
+def case_to_arrays(case: Case) -> dict[str, np.ndarray]:
+    """The case as ``case_*`` arrays (stored in an export's extras)."""
+    ids = sorted(case.beliefs)
+    src = {"plan": 0, "gp": 1, "hold": 2, "none": 3}
+    return {
+        "case_ego": np.array([case.vehicle, case.x_m, case.v_mps, case.a_mps2,
+                              case.u_prev_mps2]),
+        "case_in_neighbors": np.array(case.in_neighbors, dtype=np.int64),
+        "case_belief_ids": np.array(ids, dtype=np.int64),
+        "case_belief_meta": np.array([[src[case.beliefs[i].source], case.beliefs[i].age_s]
+                                      for i in ids]).reshape(len(ids), 2),
+        "case_belief_x": np.array([case.beliefs[i].x_m for i in ids]),
+        "case_belief_v": np.array([case.beliefs[i].v_mps for i in ids]),
+        "case_belief_std": np.array([case.beliefs[i].v_std_mps for i in ids]),
+        "case_belief_a": np.array([case.beliefs[i].a_mps2 for i in ids]),
+    }
+
+
+def case_from_arrays(ex: dict[str, np.ndarray]) -> Case | None:
+    """Inverse of :func:`case_to_arrays` (None when the arrays are absent)."""
+    if "case_ego" not in ex:
+        return None
+    names = ("plan", "gp", "hold", "none")
+    ego = ex["case_ego"]
+    beliefs = {}
+    for row, i in enumerate(ex["case_belief_ids"]):
+        meta = ex["case_belief_meta"][row]
+        beliefs[int(i)] = Belief.create(int(i), names[int(meta[0])], float(meta[1]),
+                                        ex["case_belief_x"][row], ex["case_belief_v"][row],
+                                        ex["case_belief_std"][row], ex["case_belief_a"][row])
+    return Case(vehicle=int(ego[0]), in_neighbors=tuple(int(i) for i in
+                                                      ex["case_in_neighbors"]),
+                x_m=float(ego[1]), v_mps=float(ego[2]), a_mps2=float(ego[3]),
+                u_prev_mps2=float(ego[4]), beliefs=beliefs)
+
+
+def generate_instances(count: int, seed: int = 0, params: MLDParams | None = None,
+                       events_share: float = 0.7) -> list[tuple[Case, MIQP]]:
+    """A realistic set of (case, export) pairs (see :func:`random_case`)."""
+    params = params if params is not None else MLDParams()
+    rng = np.random.default_rng(seed)
+    cache: dict = {}
+    out = []
+    for _ in range(count):
+        case = random_case(rng, params, events=bool(rng.random() < events_share))
+        mld = build_mld(case, params, cache)
+        apply_case(mld, case)
+        miqp = mld.export()
+        miqp.extras.update(case_to_arrays(case))
+        out.append((case, miqp))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# reference solvers
+# ----------------------------------------------------------------------------------------------
+
+
+def _integer_choices(miqp: MIQP) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+    """Per independent block of integers: the list of (indices, values) it can take."""
+    ints = np.asarray(miqp.integer, dtype=np.int64)
+    lb = np.ceil(miqp.lb[ints] - 1e-9)
+    ub = np.floor(miqp.ub[ints] + 1e-9)
+    pos = {int(i): k for k, i in enumerate(ints)}
+    used = np.zeros(ints.size, dtype=bool)
+    blocks: list[list[tuple[np.ndarray, np.ndarray]]] = []
+    groups = miqp.extras.get("event_groups")
+    if groups is not None:
+        for g in np.asarray(groups, dtype=np.int64):
+            ks = np.array([pos[int(i)] for i in g])
+            opts = []
+            for m in range(g.size):
+                vals = np.zeros(g.size)
+                vals[m] = 1.0
+                if np.all(vals >= lb[ks]) and np.all(vals <= ub[ks]):
+                    opts.append((g, vals))
+            blocks.append(opts)
+            used[ks] = True
+    for k in np.flatnonzero(~used):
+        vals = np.arange(lb[k], ub[k] + 1.0)
+        blocks.append([(ints[k:k + 1], np.array([v])) for v in vals])
+    return blocks
+
+
+def enumerate_miqp(miqp: MIQP, max_assignments: int = 20_000) -> dict[str, Any]:
+    """Brute force: fix every integer assignment, solve the QP (PIQP), keep the best.
+
+    One-hot event groups (extras ``event_groups``) are enumerated as groups. Returns a dict
+    with ``status`` (``optimal``, ``infeasible`` or ``too_large``), ``x``, ``objective``,
+    ``assignments`` and ``time_s``.
+    """
+    t0 = time.perf_counter()
+    blocks = _integer_choices(miqp)
+    count = math.prod(len(b) for b in blocks) if blocks else 1
+    if count > max_assignments:
+        return {"status": "too_large", "x": None, "objective": math.inf,
+                "assignments": count, "time_s": 0.0}
+    n = miqp.n
+    ints = np.asarray(miqp.integer, dtype=np.int64)
+    cont = np.setdiff1d(np.arange(n), ints)
+    P, c = miqp.P, miqp.c
+    Pcc = np.asfortranarray(P[np.ix_(cont, cont)])
+    G = miqp.G
+    fin = np.isfinite(miqp.h)
+    Gc = np.asfortranarray(G[np.ix_(fin, cont)])
+    A = miqp.A_eq
+    arows = np.flatnonzero(np.any(A[:, cont] != 0.0, axis=1)) if A.shape[0] else np.empty(0, int)
+    crow = np.setdiff1d(np.arange(A.shape[0]), arows)
+    Ac = np.asfortranarray(A[np.ix_(arows, cont)]) if arows.size else None
+    solver = piqp.DenseSolver()
+    st = solver.settings
+    st.eps_abs, st.eps_rel, st.eps_primal_inf = 1e-10, 1e-11, 1e-9
+    lbc = np.where(np.isfinite(miqp.lb[cont]), miqp.lb[cont], -1e30)
+    ubc = np.where(np.isfinite(miqp.ub[cont]), miqp.ub[cont], 1e30)
+    setup = False
+    best, best_x = math.inf, None
+    xi = np.zeros(n)
+    for combo in itertools.product(*blocks) if blocks else [()]:
+        xi[:] = 0.0
+        for idx, vals in combo:
+            xi[idx] = vals
+        if crow.size and np.any(np.abs(A[crow] @ xi - miqp.b_eq[crow]) > 1e-9):
+            continue
+        cc = c[cont] + P[np.ix_(cont, ints)] @ xi[ints]
+        hh = miqp.h[fin] - G[np.ix_(fin, ints)] @ xi[ints]
+        bb = (miqp.b_eq[arows] - A[np.ix_(arows, ints)] @ xi[ints]) if arows.size else None
+        if not setup:
+            solver.setup(Pcc, cc, Ac, bb, Gc, np.full(hh.size, -np.inf), hh, lbc, ubc)
+            setup = True
+        else:
+            solver.update(c=cc, b=bb, h_u=hh)
+        status = solver.solve()
+        if status != piqp.PIQP_SOLVED:
+            continue
+        x = xi.copy()
+        x[cont] = solver.result.x
+        obj = miqp.objective(x)
+        if obj < best:
+            best, best_x = obj, x
+    return {"status": "optimal" if best_x is not None else "infeasible", "x": best_x,
+            "objective": best, "assignments": count, "time_s": time.perf_counter() - t0}
+
+
+def scip_available() -> bool:
+    """True when pyscipopt imports."""
+    try:
+        import pyscipopt  # noqa: F401
+    except ImportError:  # pragma: no cover
+        return False
+    return True
+
+
+def scip_solve(miqp: MIQP, *, gap: float = 1e-10, feastol: float = 1e-9,
+               time_limit_s: float = 120.0, sos1: bool = False,
+               settings: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Solve an export with SCIP (pyscipopt), built from the matrices.
+
+    The quadratic objective becomes ``min z`` with ``0.5 x'Px + c'x <= z``; with ``sos1`` the
+    one-hot event groups (extras ``event_groups``) are also declared SOS1. Returns a dict
+    with ``status``, ``x``, ``objective`` (the export's objective of ``x``), ``nodes``,
+    ``solve_s`` (SCIP's solving time) and ``time_s`` (with the model build).
+    """
+    import pyscipopt as ps
+
+    t0 = time.perf_counter()
+    mdl = ps.Model()
+    mdl.hideOutput()
+    mdl.setParam("limits/gap", gap)
+    mdl.setParam("limits/absgap", gap)
+    mdl.setParam("numerics/feastol", feastol)
+    mdl.setParam("limits/time", time_limit_s)
+    mdl.setParam("parallel/maxnthreads", 1)
+    for key, value in (settings or {}).items():
+        mdl.setParam(key, value)
+    n = miqp.n
+    ints = set(int(i) for i in miqp.integer)
+    xs = []
+    for i in range(n):
+        lb = float(miqp.lb[i]) if np.isfinite(miqp.lb[i]) else None
+        ub = float(miqp.ub[i]) if np.isfinite(miqp.ub[i]) else None
+        vt = "C"
+        if i in ints:
+            vt = "B" if (lb is not None and ub is not None and lb >= 0 and ub <= 1) else "I"
+        xs.append(mdl.addVar(lb=lb, ub=ub, vtype=vt))
+    for r in range(miqp.A_eq.shape[0]):
+        nz = np.flatnonzero(miqp.A_eq[r])
+        mdl.addCons(ps.quicksum(float(miqp.A_eq[r, j]) * xs[j] for j in nz)
+                    == float(miqp.b_eq[r]))
+    for r in range(miqp.G.shape[0]):
+        nz = np.flatnonzero(miqp.G[r])
+        if not np.isfinite(miqp.h[r]) or nz.size == 0:
+            continue
+        mdl.addCons(ps.quicksum(float(miqp.G[r, j]) * xs[j] for j in nz) <= float(miqp.h[r]))
+    if sos1 and "event_groups" in miqp.extras:
+        for g in np.asarray(miqp.extras["event_groups"], dtype=np.int64):
+            mdl.addConsSOS1([xs[int(j)] for j in g])
+    z = mdl.addVar(lb=None, ub=None)
+    iu, ju = np.nonzero(np.triu(miqp.P))
+    quad = ps.quicksum((0.5 if i == j else 1.0) * float(miqp.P[i, j]) * xs[i] * xs[j]
+                       for i, j in zip(iu, ju, strict=True))
+    lin = ps.quicksum(float(miqp.c[j]) * xs[j] for j in np.flatnonzero(miqp.c))
+    mdl.addCons(quad + lin <= z)
+    mdl.setObjective(z, "minimize")
+    mdl.optimize()
+    status = mdl.getStatus()
+    out: dict[str, Any] = {"status": status, "x": None, "objective": math.inf,
+                           "nodes": int(mdl.getNNodes()), "solve_s": float(mdl.getSolvingTime()),
+                           "dual_bound": float(mdl.getDualbound()),
+                           "primal_bound": (float(mdl.getPrimalbound()) if mdl.getNSols()
+                                            else math.inf)}
+    if status in ("optimal", "gaplimit"):  # gaplimit: optimal within the gap asked for
+        status = out["status"] = "optimal"
+        x = np.array([mdl.getVal(v) for v in xs])
+        out["x"] = x
+        out["objective"] = miqp.objective(x)
+    out["time_s"] = time.perf_counter() - t0
+    return out
+
+
+class GurobiPersistent:
+    """A gurobipy model built once for an export shape, updated in place per instance.
+
+    Per instance: variable bounds, right-hand sides, the changed constraint coefficients
+    (``chgCoeff``) and the objective (``setMObjective``). Tolerances tightened (MIPGap 1e-9,
+    feasibility and integrality 1e-9), one thread.
+    """
+
+    def __init__(self, miqp: MIQP):
+        import gurobipy as gp
+
+        self._gp = gp
+        self.env = gp.Env(params={"OutputFlag": 0})
+        m = gp.Model(env=self.env)
+        m.Params.MIPGap = 1e-9
+        m.Params.MIPGapAbs = 1e-9
+        m.Params.FeasibilityTol = 1e-9
+        m.Params.IntFeasTol = 1e-9
+        m.Params.OptimalityTol = 1e-9
+        m.Params.Threads = 1
+        n = miqp.n
+        vtype = np.array([gp.GRB.CONTINUOUS] * n)
+        vtype[np.asarray(miqp.integer, dtype=np.int64)] = gp.GRB.BINARY
+        self.x = m.addMVar(n, lb=-gp.GRB.INFINITY, ub=gp.GRB.INFINITY, vtype=vtype)
+        self.G = np.array(miqp.G, copy=True)
+        self.A = np.array(miqp.A_eq, copy=True)
+        self.cg = m.addMConstr(self.G, self.x, "<", self._rhs(miqp.h))
+        self.ce = m.addMConstr(self.A, self.x, "=", miqp.b_eq)
+        self.model = m
+        self.shape = (n, miqp.G.shape[0], miqp.A_eq.shape[0])
+        self._vars = self.x.tolist()
+        self._cons_g = self.cg.tolist()
+        self._cons_e = self.ce.tolist()
+        m.update()
+
+    def _rhs(self, h: np.ndarray) -> np.ndarray:
+        return np.where(np.isfinite(h), h, self._gp.GRB.INFINITY)
+
+    def solve(self, miqp: MIQP) -> dict[str, Any]:
+        """Update the model to ``miqp`` and optimise it."""
+        gp = self._gp
+        t0 = time.perf_counter()
+        m = self.model
+        inf = gp.GRB.INFINITY
+        self.x.setAttr("LB", np.where(np.isfinite(miqp.lb), miqp.lb, -inf))
+        self.x.setAttr("UB", np.where(np.isfinite(miqp.ub), miqp.ub, inf))
+        self.cg.setAttr("RHS", self._rhs(miqp.h))
+        self.ce.setAttr("RHS", miqp.b_eq)
+        for M, old, cons in ((miqp.G, self.G, self._cons_g), (miqp.A_eq, self.A, self._cons_e)):
+            rr, cc = np.nonzero(M != old)
+            for r, j in zip(rr.tolist(), cc.tolist(), strict=True):
+                m.chgCoeff(cons[r], self._vars[j], float(M[r, j]))
+            old[rr, cc] = M[rr, cc]
+        m.setMObjective(0.5 * miqp.P, miqp.c, 0.0, sense=gp.GRB.MINIMIZE)
+        m.optimize()
+        st = m.Status
+        out: dict[str, Any] = {"status": {2: "optimal", 3: "infeasible"}.get(st, str(st)),
+                               "x": None, "objective": math.inf,
+                               "nodes": int(m.NodeCount) if st == 2 else 0}
+        if st == 2:
+            x = np.array(self.x.X)
+            out["x"] = x
+            out["objective"] = miqp.objective(x)
+        out["time_s"] = time.perf_counter() - t0
+        return out
+
+
+class CvxpyParametric:
+    """One CVXPY problem with Parameters for an export shape, compiled once (DPP).
+
+    ``0.5 x'Px`` is written ``0.5 ||L x||^2`` with the parameter ``L`` a square root of ``P``
+    (the product of a parameter and a variable keeps the problem DPP).
+    """
+
+    def __init__(self, miqp: MIQP, solver: str | None = None):
+        import cvxpy as cp
+
+        self._cp = cp
+        n = miqp.n
+        ints = np.asarray(miqp.integer, dtype=np.int64)
+        cont = np.setdiff1d(np.arange(n), ints)
+        self.xc = cp.Variable(cont.size)
+        self.xi = cp.Variable(ints.size, boolean=True)
+        Sc = np.zeros((n, cont.size))
+        Sc[cont, np.arange(cont.size)] = 1.0
+        Si = np.zeros((n, ints.size))
+        Si[ints, np.arange(ints.size)] = 1.0
+        x = Sc @ self.xc + Si @ self.xi
+        # the quadratic part lives on the variables outside the event groups (the one-hot
+        # events have no quadratic cost): a smaller square root keeps the model small enough
+        # for a size-limited solver licence
+        if "event_groups" in miqp.extras:
+            quad = np.setdiff1d(np.arange(n), np.asarray(miqp.extras["event_groups"]).ravel())
+        else:
+            quad = np.flatnonzero(np.any(miqp.P != 0.0, axis=0))
+        self._quad = quad
+        Sq = np.zeros((quad.size, n))
+        Sq[np.arange(quad.size), quad] = 1.0
+        self.L = cp.Parameter((quad.size, quad.size))
+        self.c = cp.Parameter(n)
+        self.G = cp.Parameter(miqp.G.shape)
+        self.h = cp.Parameter(miqp.G.shape[0])
+        self.A = cp.Parameter(miqp.A_eq.shape)
+        self.b = cp.Parameter(miqp.A_eq.shape[0])
+        self.lb = cp.Parameter(n)
+        self.ub = cp.Parameter(n)
+        cons = [self.G @ x <= self.h, self.A @ x == self.b, x >= self.lb, x <= self.ub]
+        self.problem = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(self.L @ (Sq @ x))
+                                              + self.c @ x), cons)
+        self._x = x
+        self._Sc, self._Si, self._cont, self._ints = Sc, Si, cont, ints
+        installed = cp.installed_solvers()
+        self.solver = solver or next((s for s in ("GUROBI", "SCIP") if s in installed), None)
+        self.shape = (n, miqp.G.shape[0], miqp.A_eq.shape[0])
+        self.opts: dict[str, Any] = {}
+        if self.solver == "GUROBI":
+            self.opts = {"MIPGap": 1e-9, "MIPGapAbs": 1e-9, "FeasibilityTol": 1e-9,
+                         "IntFeasTol": 1e-9, "OptimalityTol": 1e-9, "Threads": 1}
+        elif self.solver == "SCIP":
+            self.opts = {"scip_params": {"limits/gap": 1e-10, "numerics/feastol": 1e-9}}
+
+    def solve(self, miqp: MIQP) -> dict[str, Any]:
+        """Set the parameters to ``miqp`` and solve."""
+        t0 = time.perf_counter()
+        q = self._quad
+        Pq = miqp.P[np.ix_(q, q)]
+        outside = np.ones(miqp.n, dtype=bool)
+        outside[q] = False
+        if np.any(miqp.P[outside] != 0.0):
+            raise ValueError("quadratic cost outside the variables this problem was built for")
+        w, V = np.linalg.eigh(Pq)
+        self.L.value = (V * np.sqrt(np.maximum(w, 0.0))).T
+        self.c.value = miqp.c
+        big = 1e20
+        self.G.value = miqp.G
+        self.h.value = np.minimum(miqp.h, big)
+        self.A.value = miqp.A_eq
+        self.b.value = miqp.b_eq
+        self.lb.value = np.maximum(miqp.lb, -big)
+        self.ub.value = np.minimum(miqp.ub, big)
+        self.problem.solve(solver=self.solver, warm_start=False, **self.opts)
+        st = self.problem.status
+        out: dict[str, Any] = {"status": st, "x": None, "objective": math.inf}
+        if st in ("optimal", "optimal_inaccurate"):
+            x = np.zeros(miqp.n)
+            x[self._cont] = self.xc.value
+            x[self._ints] = self.xi.value
+            out["x"] = x
+            out["objective"] = miqp.objective(x)
+            out["status"] = "optimal"
+        out["time_s"] = time.perf_counter() - t0
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the benchmark
+# ----------------------------------------------------------------------------------------------
+
+
+def _load_dir(path: Path) -> list[tuple[Case | None, MIQP]]:
+    files = sorted(path.glob("*.npz"))
+    if not files:
+        raise FileNotFoundError(f"{path}: no .npz instances")
+    out = []
+    for f in files:
+        miqp = MIQP.load(f)
+        out.append((case_from_arrays(miqp.extras), miqp))
+    return out
+
+
+def _stats(times_s: list[float]) -> dict[str, float]:
+    t = np.array(times_s) * 1e3
+    if t.size == 0:
+        return {"median_ms": math.nan, "p95_ms": math.nan, "max_ms": math.nan}
+    return {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
+            "max_ms": float(t.max())}
+
+
+def run_benchmark(instances_dir: str | Path | None = None, *, count: int = 300, seed: int = 0,
+                  solvers: tuple[str, ...] = ("ours-piqp", "ours-daqp", "ours-generic",
+                                              "gurobipy", "cvxpy", "scip", "enumerate"),
+                  max_enumeration: int = 5000, save_dir: str | Path | None = None,
+                  params: MLDParams | None = None, warm_passes: int = 1) -> dict[str, Any]:
+    """Run every solver on one instance set and collect timings and disagreements.
+
+    Parameters
+    ----------
+    instances_dir : path, optional
+        Directory of ``.npz`` exports; default: generate ``count`` realistic instances.
+    count, seed : int
+        Size and seed of the generated set.
+    solvers : tuple of str
+        Which solvers to run (unavailable ones are skipped with a reason).
+    max_enumeration : int
+        Brute force only on instances with at most this many integer assignments.
+    save_dir : path, optional
+        Write the generated instances there as ``.npz`` (with their case data).
+    params : MLDParams, optional
+        Parameters of the generated instances (default: the paper's).
+    warm_passes : int
+        Untimed passes of our persistent solvers first (fills their structure caches, as a
+        run of the simulator does after its first ticks).
+
+    Returns
+    -------
+    dict
+        ``instances`` (count, with events), per solver ``times`` statistics (all instances and
+        events-only), ``nodes`` statistics, ``max_rel_diff`` vs ours-piqp, skip reasons, and
+        the machine description.
+    """
+    params = params if params is not None else MLDParams()
+    if instances_dir is not None:
+        inst = _load_dir(Path(instances_dir))
+        source = str(instances_dir)
+    else:
+        inst = generate_instances(count, seed, params)
+        source = f"generated: {count} instances, seed {seed}"
+    if save_dir is not None:
+        sd = Path(save_dir)
+        sd.mkdir(parents=True, exist_ok=True)
+        for i, (_, miqp) in enumerate(inst):
+            miqp.save(sd / f"instance_{i:04d}.npz")
+    events = np.array([bool(np.any(m.ub[np.asarray(m.extras["event_groups"]).ravel()]
+                                   > m.lb[np.asarray(m.extras["event_groups"]).ravel()]))
+                       if "event_groups" in m.extras else False for _, m in inst])
+    results: dict[str, dict[str, Any]] = {}
+    skipped: dict[str, str] = {}
+
+    def record(name: str, outs: list[dict[str, Any] | None]) -> None:
+        results[name] = {"outs": outs}
+
+    for name in solvers:
+        outs: list[dict[str, Any] | None] = [None] * len(inst)
+        try:
+            if name in ("ours-piqp", "ours-daqp"):
+                ns = name.split("-")[1]
+                if ns == "daqp" and not bnb.daqp_available():
+                    skipped[name] = "daqp not installed"
+                    continue
+                if any(c is None for c, _ in inst):
+                    skipped[name] = "instances carry no case data (use ours-generic)"
+                    continue
+                cache: dict = {}
+                solvers_bb: dict[int, bnb.BranchAndBound] = {}
+                for p in range(warm_passes + 1):
+                    for i, (case, _) in enumerate(inst):
+                        mld = build_mld(case, params, cache)
+                        bb = solvers_bb.get(id(mld))
+                        if bb is None:
+                            bb = solvers_bb[id(mld)] = bnb.BranchAndBound(mld.qp,
+                                                                          node_solver=ns)
+                        t0 = time.perf_counter()
+                        apply_case(mld, case)
+                        res = bb.solve()
+                        dt = time.perf_counter() - t0
+                        if p == warm_passes:
+                            x = mld.to_export(res.x) if res.x is not None else None
+                            outs[i] = {"status": res.status, "time_s": dt, "nodes": res.nodes,
+                                       "objective": (inst[i][1].objective(x) if x is not None
+                                                     else math.inf)}
+            elif name == "ours-generic":
+                for i, (_, miqp) in enumerate(inst):
+                    res = bnb.solve(miqp)
+                    outs[i] = {"status": res.status, "time_s": res.time_s, "nodes": res.nodes,
+                               "objective": res.objective}
+            elif name == "gurobipy":
+                models: dict[tuple, GurobiPersistent] = {}
+                for i, (_, miqp) in enumerate(inst):
+                    key = (miqp.n, miqp.G.shape[0], miqp.A_eq.shape[0])
+                    if key not in models:
+                        models[key] = GurobiPersistent(miqp)
+                        models[key].solve(miqp)  # first solve of a fresh model: untimed
+                    outs[i] = models[key].solve(miqp)
+            elif name == "cvxpy":
+                probs: dict[tuple, CvxpyParametric] = {}
+                for i, (_, miqp) in enumerate(inst):
+                    key = (miqp.n, miqp.G.shape[0], miqp.A_eq.shape[0])
+                    if key not in probs:
+                        probs[key] = CvxpyParametric(miqp)
+                        if probs[key].solver is None:
+                            raise RuntimeError("no MIQP solver available to CVXPY")
+                        probs[key].solve(miqp)  # compilation: untimed
+                    outs[i] = probs[key].solve(miqp)
+                results.setdefault("_meta", {})["cvxpy_solver"] = next(iter(probs.values())).solver
+            elif name == "scip":
+                if not scip_available():
+                    skipped[name] = "pyscipopt not installed"
+                    continue
+                for i, (_, miqp) in enumerate(inst):
+                    outs[i] = scip_solve(miqp)
+            elif name == "enumerate":
+                for i, (_, miqp) in enumerate(inst):
+                    r = enumerate_miqp(miqp, max_enumeration)
+                    if r["status"] != "too_large":
+                        outs[i] = r
+            else:
+                skipped[name] = "unknown solver"
+                continue
+        except Exception as exc:  # a missing licence or package must not stop the benchmark
+            skipped[name] = f"{type(exc).__name__}: {exc}"[:200]
+            continue
+        record(name, outs)
+
+    meta = results.pop("_meta", {})
+    ref = results.get("ours-piqp", results.get("ours-generic"))
+    summary: dict[str, Any] = {}
+    for name, r in results.items():
+        outs = r["outs"]
+        idx = [i for i, o in enumerate(outs) if o is not None]
+        times = [outs[i]["time_s"] for i in idx]
+        times_ev = [outs[i]["time_s"] for i in idx if events[i]]
+        nodes = [outs[i].get("nodes", 0) for i in idx]
+        diffs = []
+        worst = None
+        if ref is not None:
+            for i in idx:
+                a, b = outs[i]["objective"], ref["outs"][i]["objective"]
+                if math.isfinite(a) and math.isfinite(b):
+                    d = abs(a - b) / max(1.0, abs(b))
+                    diffs.append(d)
+                    if worst is None or d > worst[1]:
+                        worst = (i, d)
+                elif math.isfinite(a) != math.isfinite(b):
+                    diffs.append(math.inf)
+                    worst = (i, math.inf)
+        statuses: dict[str, int] = {}
+        for i in idx:
+            statuses[outs[i]["status"]] = statuses.get(outs[i]["status"], 0) + 1
+        summary[name] = {"solved": len(idx), "all": _stats(times), "events": _stats(times_ev),
+                         "nodes_median": float(np.median(nodes)) if nodes else math.nan,
+                         "nodes_p95": float(np.percentile(nodes, 95)) if nodes else math.nan,
+                         "nodes_max": int(max(nodes)) if nodes else 0,
+                         "max_rel_diff": max(diffs) if diffs else math.nan,
+                         "worst_instance": worst[0] if worst else None, "statuses": statuses}
+    return {"source": source, "instances": len(inst), "with_events": int(events.sum()),
+            "summary": summary, "skipped": skipped, "meta": meta,
+            "machine": {"python": sys.version.split()[0], "platform": platform.platform(),
+                        "processor": platform.processor() or platform.machine()}}
+
+
+_LABELS = {
+    "ours-piqp": "ours, B&B + PIQP nodes (persistent, update + solve)",
+    "ours-daqp": "ours, B&B + DAQP nodes (PIQP confirms infeasibility)",
+    "ours-generic": "ours, `bnb.solve` on the exported matrices (setup per instance)",
+    "gurobipy": "gurobipy, persistent model updated per instance",
+    "cvxpy": "CVXPY, Parameters compiled once",
+    "scip": "SCIP (pyscipopt), model built per instance",
+    "enumerate": "brute-force enumeration (PIQP per assignment), small instances only",
+}
+
+
+def report_markdown(result: dict[str, Any], command: str = _COMMAND) -> str:
+    """The benchmark as a markdown section."""
+    s = result["summary"]
+    lines = ["## Follower MIQP: our branch-and-bound vs the alternatives", "",
+             f"Instances: {result['instances']} ({result['with_events']} with events active); "
+             f"{result['source']}. Machine: {result['machine']['platform']}, Python "
+             f"{result['machine']['python']}. One process, sequential.", "",
+             f"Produced by `{command}`.", "",
+             "| solver | solved | median ms | p95 ms | max ms | median ms (events) | "
+             "p95 ms (events) | nodes median / p95 / max | max rel. objective diff vs ours |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in s.items():
+        label = _LABELS.get(name, name)
+        if name == "cvxpy" and result.get("meta", {}).get("cvxpy_solver"):
+            label += f" ({result['meta']['cvxpy_solver']})"
+        lines.append(
+            f"| {label} | {r['solved']} | {r['all']['median_ms']:.3f} | {r['all']['p95_ms']:.3f}"
+            f" | {r['all']['max_ms']:.2f} | {r['events']['median_ms']:.3f} | "
+            f"{r['events']['p95_ms']:.3f} | {r['nodes_median']:.0f} / {r['nodes_p95']:.0f} / "
+            f"{r['nodes_max']} | {r['max_rel_diff']:.1e} |")
+    lines.append("")
+    base = s.get("ours-daqp") or s.get("ours-piqp")
+    for ours in ("ours-piqp", "ours-daqp"):
+        if ours not in s:
+            continue
+        for other in ("gurobipy", "cvxpy", "scip"):
+            if other in s:
+                ratio = s[other]["all"]["median_ms"] / s[ours]["all"]["median_ms"]
+                ratio_ev = s[other]["events"]["median_ms"] / s[ours]["events"]["median_ms"]
+                lines.append(f"- median speed-up of {ours} over {other}: {ratio:.1f}x "
+                             f"(events only: {ratio_ev:.1f}x)")
+    if base is None:
+        lines.append("- (our persistent solvers were not run)")
+    if result["skipped"]:
+        lines.append("")
+        for k, v in result["skipped"].items():
+            lines.append(f"- skipped {k}: {v}")
+    lines += ["", "Relative objective differences are |f - f_ours| / max(1, |f_ours|) of the "
+              "export's objective at each solver's point (tolerances 1e-9 everywhere); "
+              "times are wall times per instance including each solver's per-instance "
+              "update or build.", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Command line: run the benchmark, print (and optionally write) the markdown."""
+    ap = argparse.ArgumentParser(prog="python -m cosim.bench.mpc", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--instances", default=None, help="directory of .npz exports")
+    ap.add_argument("--count", type=int, default=300, help="generated instances")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--solvers", default="ours-piqp,ours-daqp,ours-generic,gurobipy,cvxpy,scip,"
+                    "enumerate", help="comma-separated list")
+    ap.add_argument("--save", default=None, help="write the generated instances here")
+    ap.add_argument("--out", default=None, help="write the markdown section here")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = ap.parse_args(argv)
+    cmd = _COMMAND + (" " + " ".join(argv) if argv else "")
+    result = run_benchmark(args.instances, count=args.count, seed=args.seed,
+                           solvers=tuple(s for s in args.solvers.split(",") if s),
+                           save_dir=args.save)
+    md = report_markdown(result, command=cmd)
+    print(md)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(md)
+    return result
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main(sys.argv[1:])

@@ -1,0 +1,174 @@
+"""Our branch-and-bound (cosim/control/bnb.py) against enumeration and SCIP."""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+import pytest
+
+from cosim.bench.mpc import enumerate_miqp, generate_instances, scip_available, scip_solve
+from cosim.control import bnb
+from cosim.control.mld import MIQP, MLDParams
+from tests.mpc_instances import apply_case, build_mld, random_case
+
+
+def _rel(a: float, b: float) -> float:
+    return abs(a - b) / max(1.0, abs(b))
+
+
+def _small_instances(horizon: int, count: int, seed: int):
+    prm = MLDParams(horizon_steps=horizon, event_grid_points=5)
+    rng = np.random.default_rng(seed)
+    cache: dict = {}
+    out = []
+    for _ in range(count):
+        case = random_case(rng, prm)
+        mld = build_mld(case, prm, cache)
+        apply_case(mld, case)
+        out.append((mld, case, mld.export()))
+    return out
+
+
+@pytest.mark.parametrize("horizon,count,seed", [(2, 40, 0), (3, 10, 1)])
+def test_optimum_equals_exhaustive_enumeration(horizon: int, count: int, seed: int) -> None:
+    checked_events = 0
+    for mld, case, ex in _small_instances(horizon, count, seed):
+        ref = enumerate_miqp(ex, max_assignments=10**6)
+        assert ref["status"] == "optimal"
+        # the generic entry point on the exported matrices
+        res = bnb.solve(ex)
+        assert res.status == "optimal"
+        assert res.info["reformulated"]
+        assert _rel(res.objective, ref["objective"]) < 1e-6
+        assert ex.violation(res.x) < 1e-6
+        assert res.objective == pytest.approx(ex.objective(res.x), rel=1e-12)
+        # the controller's persistent path on the internal problem (the MLD is shared by
+        # the cases of one vehicle: write this case again)
+        apply_case(mld, case)
+        fast = bnb.BranchAndBound(mld.qp).solve()
+        assert _rel(ex.objective(mld.to_export(fast.x)), ref["objective"]) < 1e-6
+        # plain branching on every binary (no event reformulation) agrees too
+        plain = bnb.solve(ex, reformulate=False)
+        assert not plain.info["reformulated"]
+        assert _rel(plain.objective, ref["objective"]) < 1e-6
+        if bnb.daqp_available():
+            d = bnb.solve(ex, node_solver="daqp")
+            assert _rel(d.objective, ref["objective"]) < 1e-6
+        checked_events += int(np.any(ex.ub[ex.extras["event_groups"]] > 0.5)
+                              and ref["assignments"] > 2 ** 4)
+    assert checked_events >= count // 3
+
+
+def test_enumeration_can_fail_the_comparison() -> None:
+    """The comparison is able to fail: a wrong objective is detected."""
+    mld, _, ex = _small_instances(2, 1, 3)[0]
+    ref = enumerate_miqp(ex)
+    bad = MIQP(ex.P, ex.c + 0.1, ex.A_eq, ex.b_eq, ex.G, ex.h, ex.lb, ex.ub, ex.integer,
+               dict(ex.extras))
+    assert _rel(bnb.solve(bad).objective, ref["objective"]) > 1e-6
+
+
+def test_infeasible_instances_are_reported() -> None:
+    mld, _, ex = _small_instances(3, 1, 4)[0]
+    # (a) chance budget below the cheapest trajectory: the reformulated path
+    chance = int(np.flatnonzero(np.any(ex.G[:, ex.extras["event_groups"].ravel()] != 0,
+                                       axis=1))[0])
+    h = ex.h.copy()
+    h[chance] = 0.9 * ex.extras["event_groups"].shape[0] * np.min(
+        ex.G[chance, ex.extras["event_groups"].ravel()])
+    inf_a = MIQP(ex.P, ex.c, ex.A_eq, ex.b_eq, ex.G, h, ex.lb, ex.ub, ex.integer,
+                 dict(ex.extras))
+    ra = bnb.solve(inf_a)
+    assert ra.status == "infeasible" and ra.x is None and math.isinf(ra.objective)
+    assert enumerate_miqp(inf_a)["status"] == "infeasible"
+    # (b) integer-infeasible although the relaxation is feasible: 0.3 <= w <= 0.7
+    w = int(ex.extras["event_groups"][0, 0])
+    rows = np.zeros((2, ex.n))
+    rows[0, w], rows[1, w] = 1.0, -1.0
+    inf_b = MIQP(ex.P, ex.c, ex.A_eq, ex.b_eq, np.vstack([ex.G, rows]),
+                 np.r_[ex.h, 0.7, -0.3], ex.lb, ex.ub, ex.integer, dict(ex.extras))
+    rb = bnb.solve(inf_b)
+    assert not rb.info["reformulated"]  # the extra rows on w defeat the reformulation
+    assert rb.status == "infeasible"
+    # (c) the persistent path
+    qp = mld.qp
+    old = qp.hu[mld.m_core]  # the chance row
+    qp.hu[mld.m_core] = 0.5
+    assert bnb.BranchAndBound(qp).solve().status == "infeasible"
+    qp.hu[mld.m_core] = old
+    assert bnb.BranchAndBound(qp).solve().status == "optimal"
+
+
+def test_node_limit_is_honoured_and_flagged() -> None:
+    rng = np.random.default_rng(8)
+    prm = MLDParams()
+    found = 0
+    for _ in range(200):
+        case = random_case(rng, prm, events=True)
+        mld = build_mld(case, prm)
+        apply_case(mld, case)
+        full = bnb.BranchAndBound(mld.qp).solve()
+        if full.nodes < 6:
+            continue
+        lim = bnb.BranchAndBound(mld.qp, node_limit=3).solve()
+        assert lim.status == "node_limit"
+        assert lim.nodes <= 3
+        assert lim.bound <= full.objective + 1e-9
+        if lim.x is not None:
+            assert lim.objective >= full.objective - 1e-9 * max(1.0, abs(full.objective))
+        found += 1
+        if found >= 5:
+            break
+    assert found >= 5
+
+
+def test_result_fields_and_generic_miqp() -> None:
+    """bnb.solve on a hand-made MIQP without any event metadata."""
+    # min (x0 - 0.4)^2 + (x1 - 1.6)^2 + x2, x0 binary, x1 integer in [0, 3], x0 + x1 <= 2
+    P = np.diag([2.0, 2.0, 0.0])
+    c = np.array([-0.8, -3.2, 1.0])
+    G = np.array([[1.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+    h = np.array([2.0, 0.0])
+    m = MIQP(P, c, np.zeros((0, 3)), np.zeros(0), G, h, np.array([0.0, 0.0, 0.0]),
+             np.array([1.0, 3.0, 5.0]), np.array([0, 1]))
+    r = bnb.solve(m)
+    assert r.status == "optimal"
+    assert np.allclose(r.x, [0.0, 2.0, 0.0], atol=1e-7)
+    assert r.objective == pytest.approx(m.objective(r.x))
+    assert r.nodes >= 1 and r.qp_solves >= r.nodes and r.time_s > 0.0
+
+
+def _scip_job(miqp: MIQP) -> dict:
+    return scip_solve(miqp, gap=1e-7, feastol=1e-6, time_limit_s=5.0,
+                      settings={"presolving/maxrounds": 0})
+
+
+@pytest.mark.skipif(not scip_available(), reason="pyscipopt not installed")
+def test_agrees_with_scip_on_realistic_instances() -> None:
+    inst = generate_instances(200, seed=7)
+    miqps = [m for _, m in inst]
+    assert sum(np.any(m.ub[m.extras["event_groups"]] > m.lb[m.extras["event_groups"]])
+               for m in miqps) >= 120
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        scip = list(pool.map(_scip_job, miqps, chunksize=10))
+    compared = bounded = 0
+    worst = 0.0
+    cache: dict = {}
+    for (case, m), s in zip(inst, scip, strict=True):
+        mld = build_mld(case, MLDParams(), cache)
+        apply_case(mld, case)
+        ours = bnb.BranchAndBound(mld.qp).solve()
+        assert ours.status == "optimal"
+        f = m.objective(mld.to_export(ours.x))
+        if s["status"] == "optimal":
+            d = _rel(f, s["objective"])
+            worst = max(worst, d)
+            assert d < 1e-6, (f, s["objective"])
+            compared += 1
+        else:  # SCIP's time limit: our optimum must lie within its proven bounds
+            assert f >= s["dual_bound"] - 1e-6 * max(1.0, abs(f))
+            assert f <= s["primal_bound"] + 1e-6 * max(1.0, abs(f))
+            bounded += 1
+    assert compared >= 190, (compared, bounded)

@@ -1,0 +1,248 @@
+"""The follower MIQP (cosim/control/mld.py): cost, constraints, modes, export, save/load."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cosim.control import bnb
+from cosim.control.base import Belief
+from cosim.control.mld import MIQP, FollowerMLD, MLDParams, event_grid
+from tests.mpc_instances import apply_case, build_mld, random_case
+
+PRM = MLDParams()
+N, TS = PRM.horizon_steps, PRM.step_s
+
+
+def _belief(sender: int, x0: float, v, std=None, source: str = "plan") -> Belief:
+    v = np.asarray(v, dtype=float)
+    x = x0 + TS * np.r_[0.0, np.cumsum(v[:-1])]
+    std = np.zeros(N + 1) if std is None else np.asarray(std, dtype=float)
+    return Belief.create(sender, source, 0.1, x, v, std, np.zeros(N + 1))
+
+
+def _direct_cost(mld: FollowerMLD, x_ego: float, v0: float, a0: float, u_prev: float,
+                 beliefs: dict[int, Belief], x_exp: np.ndarray) -> float:
+    """The paper's cost (with our decisions) written out directly, from a rollout."""
+    p = mld.params
+    n = mld.vehicle
+    tau, ds, lv = p.headway_s, p.standstill_m, p.length_m
+    u = x_exp[mld.iu]
+    e = x_exp[mld.ie]
+    # ego rollout, absolute positions
+    xs, vs, as_ = [x_ego], [v0], [a0]
+    for k in range(N):
+        xs.append(xs[-1] + TS * vs[-1])
+        vs.append(vs[-1] + TS * as_[-1])
+        as_.append(as_[-1] + TS * p.driveline_bandwidth_per_s * (u[k] - as_[-1]))
+    xs, vs, as_ = map(np.array, (xs, vs, as_))
+    traj_x: dict[int, np.ndarray] = {}
+    traj_v: dict[int, np.ndarray] = {}
+    for i, b in beliefs.items():
+        v = b.v_mps.copy()
+        if i == mld.ref and b.uncertain:
+            v[:N] = v[:N] + b.v_std_mps[:N] * e
+        traj_v[i] = v
+        traj_x[i] = b.x_m[0] + TS * np.r_[0.0, np.cumsum(v[:-1])]
+
+    def speed(j: int) -> np.ndarray:
+        return traj_v[j] if (j != n and j in traj_v) else vs
+
+    cost = 0.0
+    ks = np.arange(1, N + 1)
+    if mld.ref is not None:
+        m = n - 1 - mld.ref
+        d = traj_x[mld.ref] - xs - lv - m * (tau * vs + ds + lv)
+        dd = d - tau * vs - ds
+        dv = traj_v[mld.ref] - vs
+        cost += np.sum(p.q_gap_error * dd[ks] ** 2 + p.q_speed_diff * dv[ks] ** 2)
+    cost += np.sum(p.q_accel * as_[ks] ** 2)
+    for i in beliefs:
+        if i < n:
+            r = traj_x[i] - xs - sum(tau * speed(j) + ds + lv for j in range(i + 1, n + 1))
+        else:
+            r = xs - traj_x[i] - sum(tau * speed(j) + ds + lv for j in range(n + 1, i + 1))
+        cost += np.sum(p.c_gap * r[ks] ** 2 + p.c_speed * (traj_v[i] - vs)[ks] ** 2)
+    du = np.diff(np.r_[u_prev, u])
+    cost += p.input_rate_weight * np.sum(du ** 2)
+    for s in (x_exp[mld.i_s], x_exp[mld.i_sv]):
+        cost += p.slack_weight * s ** 2 + p.slack_linear_weight * s
+    cost += p.prob_weight * -mld.chance_log_prob(x_exp)
+    return float(cost)
+
+
+@pytest.mark.parametrize("vehicle,neigh", [(1, (0,)), (4, (0, 1, 2, 3)), (5, (1, 3)),
+                                           (3, (1, 2, 4, 6)), (2, (3,))])
+def test_cost_equals_direct_formula(vehicle: int, neigh: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(vehicle)
+    mld = FollowerMLD(vehicle, neigh, PRM)
+    x_ego, v0, a0, u_prev = 500.0, 20.0, -1.0, -0.5
+    beliefs = {}
+    for i in neigh:
+        pos = x_ego + (vehicle - i) * (PRM.length_m + PRM.headway_s * 20 + PRM.standstill_m)
+        v = 20 + rng.normal(0, 1) - 2 * TS * np.arange(N + 1)
+        std = np.linspace(0.1, 1.5, N + 1) if i == max((j for j in neigh if j < vehicle),
+                                                        default=None) else None
+        beliefs[i] = _belief(i, pos + rng.normal(0, 1), v, std, "gp" if std is not None
+                             else "plan")
+    td = mld.update(v0, a0, u_prev, x_ego, beliefs)
+    ex = mld.export()
+    for _ in range(5):
+        z = np.zeros(mld.qp.n)
+        z[mld.iu] = rng.uniform(-4, 3, N)
+        if td.events_active:
+            z[mld.ie] = rng.choice(mld.grid, N)
+        z[mld.i_s], z[mld.i_sv] = rng.uniform(0, 1, 2)
+        x = mld.to_export(z)
+        direct = _direct_cost(mld, x_ego, v0, a0, u_prev, beliefs, x)
+        assert ex.objective(x) + mld.constant == pytest.approx(direct, rel=1e-10, abs=1e-8)
+
+
+def test_reference_predecessor_and_unheard_vehicles() -> None:
+    mld = FollowerMLD(5, (1, 3), PRM)
+    assert mld.ref == 3 and mld.n_unheard == 1
+    assert FollowerMLD(2, (3,), PRM).ref is None
+    mld0 = FollowerMLD(2, (3,), PRM)
+    td = mld0.update(20.0, 0.0, 0.0, 0.0, {3: _belief(3, -30.0, np.full(N + 1, 20.0))})
+    assert not td.ref_active and not td.events_active and td.delta_e0 == 0
+    res = bnb.BranchAndBound(mld0.qp).solve()
+    assert res.status == "optimal"
+
+
+def test_export_objective_equals_internal_objective() -> None:
+    rng = np.random.default_rng(3)
+    cache: dict = {}
+    for _ in range(15):
+        case = random_case(rng, PRM)
+        mld = build_mld(case, PRM, cache)
+        apply_case(mld, case)
+        res = bnb.BranchAndBound(mld.qp).solve()
+        assert res.status == "optimal"
+        ex = mld.export()
+        x = mld.to_export(res.x)
+        assert ex.objective(x) == pytest.approx(mld.qp.objective(res.x), rel=1e-12, abs=1e-9)
+        assert ex.violation(x) < 1e-6
+
+
+def test_presolved_modes_agree_with_state() -> None:
+    rng = np.random.default_rng(11)
+    cache: dict = {}
+    seen = set()
+    for _ in range(60):
+        case = random_case(rng, PRM)
+        mld = build_mld(case, PRM, cache)
+        td = apply_case(mld, case)
+        ref = mld.ref
+        b = case.beliefs[ref]
+        m = case.vehicle - 1 - ref
+        gap = b.x_m[0] - case.x_m - PRM.length_m - m * (PRM.headway_s * case.v_mps
+                                                        + PRM.standstill_m + PRM.length_m)
+        dd0 = gap - PRM.headway_s * case.v_mps - PRM.standstill_m
+        assert td.delta_e0 == int(dd0 + PRM.eb_threshold_m <= 0.0)
+        assert td.delta_v0 == int(case.v_mps > PRM.moving_speed_mps)
+        ex = mld.export()
+        for idx, val in ((mld.ide[0], td.delta_e0), (mld.idv[0], td.delta_v0)):
+            assert ex.lb[idx] == ex.ub[idx] == val
+        seen.add((td.delta_e0, td.delta_v0))
+    assert {(0, 1), (1, 1), (0, 0)} <= seen
+
+
+def test_optimum_respects_mode_semantics() -> None:
+    rng = np.random.default_rng(5)
+    cache: dict = {}
+    p = PRM
+    for _ in range(40):
+        case = random_case(rng, PRM)
+        mld = build_mld(case, PRM, cache)
+        td = apply_case(mld, case)
+        res = bnb.BranchAndBound(mld.qp).solve()
+        x = res.x
+        _, v, _ = mld.rollout(x)
+        v = np.r_[td.v0_mps, v]
+        de = np.round(x[mld.ide])
+        dv = np.round(x[mld.idv])
+        u = x[mld.iu]
+        theta = mld._theta
+        g = np.array([mld._g_expr[k].cu @ u + mld._g_expr[k].ce @ (mld._sigma * x[mld.ie])
+                      + mld._g_expr[k].ct @ theta for k in range(N)])
+        for k in range(N):
+            if td.ref_active and abs(g[k]) > 1e-6:
+                assert de[k] == (g[k] <= 0.0)
+            if abs(v[k] - p.moving_speed_mps) > 1e-6:
+                assert dv[k] == (v[k] > p.moving_speed_mps)
+            if de[k] == 1 and dv[k] == 1:
+                assert u[k] == pytest.approx(p.input_min_mps2, abs=1e-6)
+            du = u[k] - (td.u_prev_mps2 if k == 0 else u[k - 1])
+            if de[k] == 0:
+                assert TS * p.input_min_mps2 - 1e-6 <= du <= TS * p.input_max_mps2 + 1e-6
+        xe = mld.to_export(x)
+        assert mld.chance_log_prob(xe) >= N * np.log(p.chance_level_per_step) - 1e-9
+
+
+def test_events_only_for_uncertain_reference() -> None:
+    mld = FollowerMLD(2, (0, 1), PRM)
+    v = np.full(N + 1, 25.0)
+    std = np.linspace(0.1, 1.5, N + 1)
+    plan = {0: _belief(0, 60.0, v), 1: _belief(1, 30.0, v)}
+    td = mld.update(25.0, 0.0, 0.0, 0.0, plan)
+    assert not td.events_active
+    ex = mld.export()
+    groups = ex.extras["event_groups"]
+    assert np.all(ex.lb[groups[:, mld.M // 2]] == 1.0) and np.all(ex.ub[groups] <= ex.lb[groups]
+                                                                     + 1.0)
+    assert np.all(ex.lb[mld.ie] == 0.0) and np.all(ex.ub[mld.ie] == 0.0)
+    # a GP belief of the farther predecessor only: still no events (mean only)
+    td = mld.update(25.0, 0.0, 0.0, 0.0, {0: _belief(0, 60.0, v, std, "gp"), 1: plan[1]})
+    assert not td.events_active
+    td = mld.update(25.0, 0.0, 0.0, 0.0, {0: plan[0], 1: _belief(1, 30.0, v, std, "gp")})
+    assert td.events_active
+    ex = mld.export()
+    assert np.all(ex.lb[groups] == 0.0) and np.all(ex.ub[groups] == 1.0)
+
+
+def test_event_grid_probabilities() -> None:
+    grid, nlp = event_grid(11, 3.0)
+    assert np.allclose(grid, np.linspace(-3, 3, 11))
+    p = np.exp(-nlp)
+    assert p.sum() == pytest.approx(1.0)
+    # mass of [-0.3, 0.3], renormalised by the mass of [-3.3, 3.3]
+    assert p[5] == pytest.approx(math.erf(0.3 / math.sqrt(2)) / math.erf(3.3 / math.sqrt(2)),
+                                 rel=1e-12)
+    slopes = np.diff(nlp) / np.diff(grid)
+    assert np.all(np.diff(slopes) > 0)  # convex: the epigraph reformulation is exact
+
+
+def test_soft_gap_keeps_a_bad_estimate_feasible() -> None:
+    mld = FollowerMLD(1, (0,), PRM)
+    # the belief puts the predecessor 2 m *behind* the ego's front: gap < 0 now and later
+    b = _belief(0, 100.0 + 3.0, np.full(N + 1, 10.0))
+    mld.update(20.0, 0.0, 0.0, 100.0, {0: b})
+    res = bnb.BranchAndBound(mld.qp).solve()
+    assert res.status == "optimal"
+    assert res.x[mld.i_s] > 1.0  # the gap constraint is violated, through its slack
+    assert res.x[mld.iu[0]] == pytest.approx(PRM.input_min_mps2, abs=1e-6)
+
+
+def test_save_load_roundtrip(tmp_path) -> None:
+    rng = np.random.default_rng(2)
+    case = random_case(rng, PRM, events=True)
+    mld = build_mld(case, PRM)
+    apply_case(mld, case)
+    ex = mld.export()
+    res = bnb.solve(ex)
+    ex.extras["x"] = res.x
+    ex.extras["objective"] = np.array(res.objective)
+    path = tmp_path / "inst.npz"
+    ex.save(path)
+    with np.load(path) as raw:
+        for name in ("P", "c", "A_eq", "b_eq", "G", "h", "lb", "ub", "integer"):
+            assert name in raw.files
+    back = MIQP.load(path)
+    for name in ("P", "c", "A_eq", "b_eq", "G", "h", "lb", "ub", "integer"):
+        assert np.array_equal(getattr(back, name), getattr(ex, name))
+    assert back.integer.dtype.kind == "i"
+    res2 = bnb.solve(back)
+    assert res2.objective == pytest.approx(float(back.extras["objective"]), rel=1e-9)
+    assert back.objective(back.extras["x"]) == pytest.approx(res.objective, rel=1e-12)
