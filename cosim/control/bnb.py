@@ -267,43 +267,80 @@ class _Search:
     """Best-first branch-and-bound on one (reduced) NodeProblem with persistent node solvers."""
 
     def __init__(self, prob: NodeProblem, node_solver: str, eps: float, feas_tol: float,
-                 rel_gap: float, abs_gap: float, branching: str = "first"):
+                 rel_gap: float, abs_gap: float, branching: str = "first",
+                 propagate: bool | str = True):
         self.problem = prob
         self.feas_tol = feas_tol
         self.int_tol = 1e-6
         self.branching = branching
+        self.propagate = propagate
         self.rel_gap = rel_gap
         self.abs_gap = abs_gap
+        self._eps = eps
         self._piqp = _PIQPNodes(prob, eps)
         # second opinion when a node runs into PIQP's iteration limit (in practice: infeasible
         # nodes whose certificate the strict tolerance does not accept): looser infeasibility
         # tolerance, more iterations; set up only when first needed
-        self._eps = eps
         self._piqp2: _PIQPNodes | None = None
         self._daqp = _DAQPNodes(prob, eps) if node_solver == "daqp" else None
         self._int = np.asarray(prob.integer, dtype=np.int64)
         ev = prob.events
         self._ev = ev
+        self._grid = None
         if ev is not None:
             self._grid = np.asarray(ev.grid, dtype=float)
             self._phi = ev.phi()
             self._spacing = float(np.min(np.diff(self._grid)))
             self._gi = np.arange(ev.e_index.size)
-            self._eset = ev.e_index
         self._free_bin = np.empty(0, dtype=np.int64)
+        # columns whose bounds propagation may tighten: integers and event deviations
+        self._J = np.r_[self._int, ev.e_index if ev is not None else np.empty(0, np.int64)]
+        self._nJi = self._int.size
+        self.propagated = 0
 
     def refresh(self) -> None:
+        """Per-tick preparation (the problem's arrays changed)."""
         p = self.problem
         ints = self._int
         if ints.size:
             binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
             nocost = (p.c[ints] == 0.0) & ~np.any(p.P[:, ints] != 0.0, axis=0)
             self._free_bin = ints[binary & nocost]
+        tol = self.feas_tol
+        with np.errstate(invalid="ignore"):
+            self._hu_tol = p.hu + tol * (1.0 + np.abs(p.hu))
+            self._hl_tol = p.hl - tol * (1.0 + np.abs(p.hl))
+        G = p.G
+        self._Gp = np.maximum(G, 0.0)
+        self._Gn = np.minimum(G, 0.0)
+        lo_inf = ~np.isfinite(p.lb)
+        hi_inf = ~np.isfinite(p.ub)
+        # rows whose activity bound involves an infinite variable bound: no propagation
+        self._min_inf = ((G > 0) & lo_inf[None, :]).any(axis=1) | \
+            ((G < 0) & hi_inf[None, :]).any(axis=1)
+        self._max_inf = ((G > 0) & hi_inf[None, :]).any(axis=1) | \
+            ((G < 0) & lo_inf[None, :]).any(axis=1)
+        self._lo_inf, self._hi_inf = lo_inf, hi_inf
+        J = self._J
+        GJ = G[:, J]
+        AJ = np.abs(GJ)
+        inv = 1.0 / np.where(AJ > 0.0, AJ, 1.0)
+        pos, neg = GJ > 0.0, GJ < 0.0
+        self._IP = np.where(pos, inv, 0.0)
+        self._IN = np.where(neg, inv, 0.0)
+        self._MP = np.where(pos, 0.0, _INF)
+        self._MN = np.where(neg, 0.0, _INF)
+        ptol = 1e-7
+        with np.errstate(invalid="ignore"):
+            self._hu_prop = self._hu_tol + ptol
+            self._hl_prop = self._hl_tol - ptol
         self._piqp.stale = True
         if self._piqp2 is not None:
             self._piqp2.stale = True
         if self._daqp is not None:
             self._daqp.stale = True
+
+    # -- helpers -------------------------------------------------------------------------------
 
     def _piqp_solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, int]:
         st, z = self._piqp.solve(lb, ub)
@@ -314,9 +351,83 @@ class _Search:
         st, z = self._piqp2.solve(lb, ub)
         return st, z, 2
 
-    # -- helpers -------------------------------------------------------------------------------
+    def _node(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, int]:
+        """Solve one node relaxation; returns (status, z, qp solves)."""
+        if self._daqp is None:
+            return self._piqp_solve(lb, ub)
+        st, z = self._daqp.solve(lb, ub)
+        if st == _OK:
+            return st, z, 1
+        st2, z2, n2 = self._piqp_solve(lb, ub)
+        return st2, z2, 1 + n2
 
-    def _round(self, z: np.ndarray) -> np.ndarray:
+    def _propagate(self, lb: np.ndarray, ub: np.ndarray) -> bool:
+        """Bound propagation on the rows; tightens integer and event bounds in place (repeated
+        while it changes something, at most three rounds). Returns False when the node is
+        proven infeasible."""
+        p = self.problem
+        J = self._J
+        if J.size == 0 or p.G.shape[0] == 0:
+            return True
+        lo_inf, hi_inf = self._lo_inf, self._hi_inf
+        ni = self._nJi
+        for _ in range(3):
+            L = np.where(lo_inf, 0.0, lb)
+            U = np.where(hi_inf, 0.0, ub)
+            amin = self._Gp @ L + self._Gn @ U
+            amax = self._Gp @ U + self._Gn @ L
+            amin[self._min_inf] = -_INF
+            amax[self._max_inf] = _INF
+            with np.errstate(invalid="ignore"):
+                if (amin > self._hu_prop).any() or (amax < self._hl_prop).any():
+                    return False
+                s_hu = np.minimum(np.maximum(p.hu - amin, 0.0), 1e300)
+                s_hl = np.minimum(np.maximum(amax - p.hl, 0.0), 1e300)
+            s_hu[np.isnan(s_hu)] = 1e300
+            s_hl[np.isnan(s_hl)] = 1e300
+            sh = s_hu[:, None]
+            sl = s_hl[:, None]
+            with np.errstate(over="ignore", invalid="ignore"):
+                up = np.minimum((sh * self._IP + self._MP).min(axis=0),
+                                (sl * self._IN + self._MN).min(axis=0))
+                dn = np.minimum((sl * self._IP + self._MP).min(axis=0),
+                                (sh * self._IN + self._MN).min(axis=0))
+            # x_j <= L_j + min(min_{G_rj > 0} s_hu_r / |G_rj|, min_{G_rj < 0} s_hl_r / |G_rj|)
+            # x_j >= U_j - min(min_{G_rj > 0} s_hl_r / |G_rj|, min_{G_rj < 0} s_hu_r / |G_rj|)
+            LJ, UJ = lb[J], ub[J]
+            ub_new = LJ + up
+            lb_new = UJ - dn
+            changed = False
+            if ni:
+                ji = J[:ni]
+                nu = np.minimum(UJ[:ni], np.floor(ub_new[:ni] + 1e-6))
+                nl = np.maximum(LJ[:ni], np.ceil(lb_new[:ni] - 1e-6))
+                if (nl > nu).any():
+                    return False
+                if (nu < UJ[:ni]).any() or (nl > LJ[:ni]).any():
+                    changed = True
+                    ub[ji], lb[ji] = nu, nl
+            if J.size > ni:
+                g = self._grid
+                je = J[ni:]
+                k_hi = np.searchsorted(g, ub_new[ni:] + 1e-6 * self._spacing, side="right") - 1
+                k_lo = np.searchsorted(g, lb_new[ni:] - 1e-6 * self._spacing, side="left")
+                if (k_hi < 0).any() or (k_lo >= g.size).any():
+                    return False
+                nu = np.minimum(UJ[ni:], g[np.minimum(k_hi, g.size - 1)])
+                nl = np.maximum(LJ[ni:], g[np.maximum(k_lo, 0)])
+                if (nl > nu).any():
+                    return False
+                if (nu < UJ[ni:]).any() or (nl > LJ[ni:]).any():
+                    changed = True
+                    ub[je], lb[je] = nu, nl
+            if not changed:
+                break
+        return True
+
+    def _candidate(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
+        """The rounded (and repaired) relaxation solution if it satisfies every constraint."""
+        p = self.problem
         zr = z.copy()
         if self._int.size:
             zr[self._int] = np.round(z[self._int])
@@ -326,59 +437,42 @@ class _Search:
             j = np.abs(e[:, None] - self._grid[None, :]).argmin(axis=1)
             zr[ev.e_index] = self._grid[j]
             zr[ev.t_index] = self._phi[self._gi, j]
-        return zr
-
-    def _repair(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
-        """Greedy repair of a rounded point by flipping cost-free binaries (in place).
-
-        A binary with no cost (zero objective row and column) can take any value for a given
-        rest of the point: flip, one at a time, the one that most reduces the total violation
-        of the rows it appears in (the modes are then read off the trajectory).
-        """
-        cand = self._free_bin
-        if cand.size == 0:
-            return
-        p = self.problem
-        cand = cand[lb[cand] < ub[cand]]
-        if cand.size == 0:
-            return
-        gz = p.G @ z
-        Gc = self._Gbin_cache(cand)
-        with np.errstate(invalid="ignore"):
-            viol = np.maximum(gz - p.hu, 0.0) + np.maximum(p.hl - gz, 0.0)
-            total = float(viol.sum())
-            for _ in range(2 * cand.size):
-                if total <= self.feas_tol:
-                    return
-                d = 1.0 - 2.0 * z[cand]  # +1 flips 0 -> 1, -1 flips 1 -> 0
-                gn = gz[:, None] + Gc * d[None, :]
-                vn = (np.maximum(gn - p.hu[:, None], 0.0)
-                      + np.maximum(p.hl[:, None] - gn, 0.0)).sum(axis=0)
-                j = int(np.argmin(vn))
-                if vn[j] >= total - 1e-12:
-                    return
-                z[cand[j]] += d[j]
-                gz = gn[:, j].copy()
-                total = float(vn[j])
-
-    def _Gbin_cache(self, cand: np.ndarray) -> np.ndarray:
-        return self.problem.G[:, cand]
-
-    def _feasible(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> bool:
-        p = self.problem
         tol = self.feas_tol
-        if np.any(z < lb - tol * (1.0 + np.abs(lb))) or np.any(z > ub + tol * (1.0 + np.abs(ub))):
-            return False
-        gz = p.G @ z
+        if np.any(zr < lb - tol * (1.0 + np.abs(lb))) or np.any(zr > ub + tol * (1.0 + np.abs(ub))):
+            return None
+        gz = p.G @ zr
         with np.errstate(invalid="ignore"):
-            if np.any(gz > p.hu + tol * (1.0 + np.abs(p.hu))):
-                return False
-            if np.any(gz < p.hl - tol * (1.0 + np.abs(p.hl))):
-                return False
+            hi_v = np.maximum(gz - self._hu_tol, 0.0)
+            lo_v = np.maximum(self._hl_tol - gz, 0.0)
+        total = float(hi_v.sum() + lo_v.sum())
+        if total > 0.0:
+            # greedy repair by flipping cost-free binaries (their value is free for a given
+            # rest of the point: the modes are read off the trajectory)
+            cand = self._free_bin
+            cand = cand[lb[cand] < ub[cand]] if cand.size else cand
+            if cand.size == 0:
+                return None
+            Gc = p.G[:, cand]
+            for _ in range(2 * cand.size):
+                d = 1.0 - 2.0 * zr[cand]
+                gn = gz[:, None] + Gc * d[None, :]
+                with np.errstate(invalid="ignore"):
+                    vn = (np.maximum(gn - self._hu_tol[:, None], 0.0)
+                          + np.maximum(self._hl_tol[:, None] - gn, 0.0)).sum(axis=0)
+                k = int(np.argmin(vn))
+                if vn[k] >= total:
+                    return None
+                zr[cand[k]] += d[k]
+                gz = gn[:, k].copy()
+                total = float(vn[k])
+                if total == 0.0:
+                    break
+            if total > 0.0:
+                return None
         if p.A is not None and p.A.shape[0]:
-            if np.any(np.abs(p.A @ z - p.b) > tol * (1.0 + np.abs(p.b))):
-                return False
-        return True
+            if np.any(np.abs(p.A @ zr - p.b) > tol * (1.0 + np.abs(p.b))):
+                return None
+        return zr
 
     def _select(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[int, float, float]:
         """Branching variable (index, left upper bound, right lower bound); index -1: none.
@@ -387,6 +481,7 @@ class _Search:
         earliest mode in the horizon, whose choice constrains the rest most); then the event
         deviation farthest from the grid.
         """
+        frac = None
         if self._int.size:
             zi = z[self._int]
             free = lb[self._int] < ub[self._int]
@@ -407,21 +502,12 @@ class _Search:
                 k = int(np.searchsorted(g, e[j]))  # g[k-1] < e <= g[k]
                 k = min(max(k, 1), g.size - 1)
                 return ei, float(g[k - 1]), float(g[k])
-        if self._int.size:
+        if frac is not None:
             j = int(np.argmax(frac))
             if frac[j] > 1e-9:
+                zi = z[self._int]
                 return int(self._int[j]), math.floor(zi[j]), math.floor(zi[j]) + 1.0
         return -1, 0.0, 0.0
-
-    def _node(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, int]:
-        """Solve one node relaxation; returns (status, z, qp solves)."""
-        if self._daqp is None:
-            return self._piqp_solve(lb, ub)
-        st, z = self._daqp.solve(lb, ub)
-        if st == _OK:
-            return st, z, 1
-        st2, z2, n2 = self._piqp_solve(lb, ub)
-        return st2, z2, 1 + n2
 
     # -- the search ----------------------------------------------------------------------------
 
@@ -429,18 +515,22 @@ class _Search:
         p = self.problem
         inc_z: np.ndarray | None = None
         inc = _INF
-        nodes = qps = failures = 0
+        nodes = qps = failures = propagated = 0
         counter = 0
         heap: list[tuple[float, int, int, np.ndarray, np.ndarray]] = [(-_INF, 0, 0, lb0, ub0)]
         status = "optimal"
         bound = _INF
         abs_gap, rel_gap = self.abs_gap, self.rel_gap
+        prop = self.propagate
         while heap:
             nb, depth_neg, _, lb, ub = heapq.heappop(heap)
             if nb >= inc - (abs_gap + rel_gap * abs(inc)):
                 bound = min(bound, nb)
                 heap.clear()
                 break
+            if (prop and depth_neg == 0 or prop == "all") and not self._propagate(lb, ub):
+                propagated += 1
+                continue
             if nodes >= node_limit:
                 status = "node_limit"
                 heapq.heappush(heap, (nb, depth_neg, 0, lb, ub))
@@ -456,16 +546,13 @@ class _Search:
             obj = p.objective(z)
             if obj >= inc - (abs_gap + rel_gap * abs(inc)):
                 continue
-            zr = self._round(z)
-            closed = False
-            self._repair(zr, lb, ub)
-            if self._feasible(zr, lb, ub):
+            zr = self._candidate(z, lb, ub)
+            if zr is not None:
                 objr = p.objective(zr)
                 if objr < inc:
                     inc, inc_z = objr, zr
-                closed = objr <= obj + abs_gap + rel_gap * abs(objr)
-            if closed:
-                continue
+                if objr <= obj + abs_gap + rel_gap * abs(objr):
+                    continue  # the node is solved
             j, left, right = self._select(z, lb, ub)
             if j < 0:
                 # nothing fractional, yet the rounded point is not feasible: numerical trouble
@@ -488,39 +575,43 @@ class _Search:
                 status = "inexact"
         bound = min(bound, inc)
         return BnBResult(status, inc_z, inc, nodes, qps, 0.0, bound=bound,
-                         info={"failures": failures})
+                         info={"failures": failures, "propagated": propagated})
 
 
 class _Reduced:
-    """A reduced structure: which variables are free, which rows are kept or become bounds."""
+    """A reduced structure: which variables are free, which rows are kept or become bounds,
+    with the flat indices that copy the full problem's data into it."""
 
-    __slots__ = ("free", "fixed", "rows", "brows", "bvar", "erows", "search", "prob",
-                 "int_full", "e_full", "t_full")
+    __slots__ = ("free", "fix", "rows", "brows", "bvar", "erows", "search", "prob",
+                 "p_idx", "pf_idx", "g_idx", "bcoef_idx", "rint", "rev_e")
 
-    def __init__(self, full: NodeProblem, free: np.ndarray, rows: np.ndarray,
+    def __init__(self, full: NodeProblem, free: np.ndarray, fix: np.ndarray, rows: np.ndarray,
                  brows: np.ndarray, bvar: np.ndarray, erows: np.ndarray, opts: dict):
-        self.free = free
-        self.fixed = np.flatnonzero(~np.isin(np.arange(full.n), free))
-        self.rows = rows
-        self.brows = brows
-        self.bvar = bvar  # reduced index of the single free variable of each bound row
-        self.erows = erows
+        n, m = full.n, full.G.shape[0]
+        self.free, self.fix = free, fix
+        self.rows, self.brows, self.bvar, self.erows = rows, brows, bvar, erows
         nf = free.size
-        pos = -np.ones(full.n, dtype=np.int64)
+        # flat (Fortran-order) indices into the full P and G
+        self.p_idx = (free[None, :] * n + free[:, None]).ravel(order="F")
+        self.pf_idx = (fix[None, :] * n + free[:, None]).ravel(order="F")
+        self.g_idx = (free[None, :] * m + rows[:, None]).ravel(order="F")
+        self.bcoef_idx = free[bvar] * m + brows
+        pos = -np.ones(n, dtype=np.int64)
         pos[free] = np.arange(nf)
         integer = pos[np.asarray(full.integer, dtype=np.int64)]
         integer = integer[integer >= 0]
+        self.rint = integer
         events = None
         ev = full.events
         if ev is not None:
             e_red = pos[ev.e_index]
-            keep = e_red >= 0
             t_red = pos[ev.t_index]
-            keep &= t_red >= 0
+            keep = (e_red >= 0) & (t_red >= 0)
             if keep.any():
                 phi = ev.phi()[keep]
                 events = EventBlock(e_index=e_red[keep], t_index=t_red[keep],
                                     grid=np.asarray(ev.grid, dtype=float), neg_log_p=phi)
+        self.rev_e = events.e_index if events is not None else None
         A = b = None
         if erows.size:
             A = np.zeros((erows.size, nf), order="F")
@@ -563,12 +654,15 @@ class BranchAndBound:
     branching : {"first", "most"}
         Which fractional integer to branch on: the first in index order (default) or the most
         fractional; event deviations are branched once the integers are integral.
+    propagate : bool or "all"
+        Bound propagation on the rows before the root QP (tightens integer and event bounds,
+        may prove infeasibility); ``"all"``: before every node's QP.
     """
 
     def __init__(self, problem: NodeProblem, *, node_solver: str = "piqp",
                  node_limit: int = 5000, eps: float = 1e-9, feas_tol: float = 1e-8,
                  rel_gap: float = 1e-9, abs_gap: float = 1e-9, max_structures: int = 256,
-                 branching: str = "first"):
+                 branching: str = "first", propagate: bool | str = True):
         if node_solver not in ("piqp", "daqp"):
             raise ValueError(f"node_solver must be 'piqp' or 'daqp', got {node_solver!r}")
         if node_solver == "daqp" and not daqp_available():
@@ -577,7 +671,8 @@ class BranchAndBound:
         self.node_solver = node_solver
         self.node_limit = int(node_limit)
         self._opts = {"node_solver": node_solver, "eps": eps, "feas_tol": feas_tol,
-                      "rel_gap": rel_gap, "abs_gap": abs_gap, "branching": branching}
+                      "rel_gap": rel_gap, "abs_gap": abs_gap, "branching": branching,
+                      "propagate": propagate}
         self.feas_tol = feas_tol
         self.max_structures = int(max_structures)
         self._cache: dict[bytes, _Reduced] = {}
@@ -602,15 +697,8 @@ class BranchAndBound:
         if self._int.size:
             lb[self._int] = np.ceil(lb[self._int] - 1e-9)
             ub[self._int] = np.floor(ub[self._int] + 1e-9)
-        ev = self._ev
-        if ev is not None:
-            g = self._grid
-            for ei in ev.e_index:
-                lo = g[g >= lb[ei] - 1e-9]
-                hi = g[g <= ub[ei] + 1e-9]
-                if lo.size == 0 or hi.size == 0:
-                    return None
-                lb[ei], ub[ei] = lo[0], hi[-1]
+        if self._ev is not None and not self._snap(lb, ub, self._ev.e_index):
+            return None
         if np.any(lb > ub + 1e-12):
             return None
         return lb, ub
@@ -620,16 +708,15 @@ class BranchAndBound:
         ev = self._ev
         if ev is None:
             return
-        e_fixed = lb[ev.e_index] == ub[ev.e_index]
+        ei, ti = ev.e_index, ev.t_index
+        e_fixed = lb[ei] == ub[ei]
         if not e_fixed.any():
             return
-        g = self._grid
-        for k in np.flatnonzero(e_fixed):
-            j = int(np.abs(g - lb[ev.e_index[k]]).argmin())
-            ti = ev.t_index[k]
-            val = self._phi[k, j]
-            if lb[ti] <= val <= ub[ti]:
-                lb[ti] = ub[ti] = val
+        j = np.abs(lb[ei][:, None] - self._grid[None, :]).argmin(axis=1)
+        val = self._phi[np.arange(ei.size), j]
+        ok = e_fixed & (lb[ti] <= val) & (val <= ub[ti])
+        lb[ti[ok]] = val[ok]
+        ub[ti[ok]] = val[ok]
 
     def solve(self) -> BnBResult:
         """Solve the problem as it currently is."""
@@ -645,85 +732,86 @@ class BranchAndBound:
         fix = np.flatnonzero(fixed)
         xf = lb[fix]
         tol = self.feas_tol
-        # rows
+        # rows: constant (checked, dropped), single-variable (bounds) or kept
         G = p.G
-        Gf = G[:, free]
-        off = G[:, fix] @ xf if fix.size else np.zeros(G.shape[0])
-        nnz = np.count_nonzero(Gf, axis=1)
+        Gfix = G[:, fix]
+        off = Gfix @ xf
+        nnz = np.count_nonzero(G[:, free], axis=1)
         active = np.isfinite(p.hl) | np.isfinite(p.hu)
+        nnz[~active] = 0
         const_rows = active & (nnz == 0)
         if const_rows.any():
             o = off[const_rows]
             with np.errstate(invalid="ignore"):
                 bad = (o > p.hu[const_rows] + tol * (1 + np.abs(p.hu[const_rows]))) | \
                       (o < p.hl[const_rows] - tol * (1 + np.abs(p.hl[const_rows])))
-            if np.any(bad):
+            if bad.any():
                 return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
-        brows = np.flatnonzero(active & (nnz == 1))
-        rows = np.flatnonzero(active & (nnz >= 2))
-        erows = np.empty(0, dtype=np.int64)
+        np.minimum(nnz, 2, out=nnz)
+        ecls = b""
+        eoff = None
         if p.A is not None and p.A.shape[0]:
-            Af = p.A[:, free]
-            ennz = np.count_nonzero(Af, axis=1)
-            eoff = p.A[:, fix] @ xf if fix.size else np.zeros(p.A.shape[0])
+            eoff = p.A[:, fix] @ xf
+            ennz = np.count_nonzero(p.A[:, free], axis=1)
             ec = ennz == 0
             if np.any(np.abs(eoff[ec] - p.b[ec]) > tol * (1 + np.abs(p.b[ec]))):
                 return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
-            erows = np.flatnonzero(~ec)
-        key = b"".join((np.packbits(fixed).tobytes(), b"|", np.packbits(
-            np.isin(np.arange(G.shape[0]), rows)).tobytes(), b"|", brows.tobytes(), b"|",
-            erows.tobytes()))
+            ecls = ec.tobytes()
+        key = fixed.tobytes() + nnz.astype(np.int8).tobytes() + ecls
         red = self._cache.get(key)
         if red is None:
-            bvar = np.argmax(Gf[brows] != 0.0, axis=1) if brows.size else \
-                np.empty(0, dtype=np.int64)
-            red = _Reduced(p, free, rows, brows, bvar, erows, self._opts)
+            brows = np.flatnonzero(nnz == 1)
+            rows = np.flatnonzero(nnz == 2)
+            Gb = G[np.ix_(brows, free)]
+            bvar = np.argmax(Gb != 0.0, axis=1) if brows.size else np.empty(0, dtype=np.int64)
+            erows = (np.flatnonzero(~np.frombuffer(ecls, dtype=bool)) if ecls
+                     else np.empty(0, dtype=np.int64))
+            red = _Reduced(p, free, fix, rows, brows, bvar, erows, self._opts)
             if len(self._cache) >= self.max_structures:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[key] = red
         rp = red.prob
-        # fill the reduced problem
-        rp.P[:, :] = p.P[np.ix_(free, free)]
-        rp.c[:] = p.c[free]
+        rows, brows = red.rows, red.brows
+        # fill the reduced problem (flat Fortran-order copies)
+        Pf = p.P.ravel(order="F")
+        np.take(Pf, red.p_idx, out=rp.P.ravel(order="F"))
+        np.take(p.c, free, out=rp.c)
         if fix.size:
-            rp.c += p.P[np.ix_(free, fix)] @ xf
-        rp.G[:, :] = Gf[rows]
-        rp.hl[:] = p.hl[rows] - off[rows]
-        rp.hu[:] = p.hu[rows] - off[rows]
-        if erows.size:
-            rp.A[:, :] = Af[erows]
-            rp.b[:] = p.b[erows] - eoff[erows]
+            rp.c += np.take(Pf, red.pf_idx).reshape(free.size, fix.size, order="F") @ xf
+        np.take(G.ravel(order="F"), red.g_idx, out=rp.G.ravel(order="F"))
+        offr = off[rows]
+        np.subtract(p.hl[rows], offr, out=rp.hl)
+        np.subtract(p.hu[rows], offr, out=rp.hu)
+        if red.erows.size:
+            rp.A[:, :] = p.A[np.ix_(red.erows, free)]
+            rp.b[:] = p.b[red.erows] - eoff[red.erows]
         rlb = lb[free]
         rub = ub[free]
         if brows.size:
-            coef = Gf[brows, red.bvar]
-            lo = (p.hl[brows] - off[brows]) / coef
-            hi = (p.hu[brows] - off[brows]) / coef
+            coef = np.take(G.ravel(order="F"), red.bcoef_idx)
+            offb = off[brows]
+            with np.errstate(invalid="ignore"):
+                lo = (p.hl[brows] - offb) / coef
+                hi = (p.hu[brows] - offb) / coef
             neg = coef < 0.0
-            lo[neg], hi[neg] = hi[neg], lo[neg].copy()
-            np.maximum.at(rlb, red.bvar, lo)
-            np.minimum.at(rub, red.bvar, hi)
-            rint = rp.integer
+            lo2 = np.where(neg, hi, lo)
+            hi2 = np.where(neg, lo, hi)
+            np.maximum.at(rlb, red.bvar, np.where(np.isnan(lo2), -_INF, lo2))
+            np.minimum.at(rub, red.bvar, np.where(np.isnan(hi2), _INF, hi2))
+            rint = red.rint
             if rint.size:
                 rlb[rint] = np.ceil(rlb[rint] - 1e-9)
                 rub[rint] = np.floor(rub[rint] + 1e-9)
-            rev = rp.events
-            if rev is not None:
-                g = self._grid
-                for ei in rev.e_index:
-                    lo_g = g[g >= rlb[ei] - 1e-9]
-                    hi_g = g[g <= rub[ei] + 1e-9]
-                    if lo_g.size == 0 or hi_g.size == 0:
-                        return BnBResult("infeasible", None, _INF, 0, 0,
-                                         time.perf_counter() - t0)
-                    rlb[ei], rub[ei] = lo_g[0], hi_g[-1]
+            if red.rev_e is not None:
+                if not self._snap(rlb, rub, red.rev_e):
+                    return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
             if np.any(rlb > rub + tol * (1 + np.abs(rub))):
                 return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
             np.minimum(rlb, rub, out=rlb)
         rp.lb[:] = rlb
         rp.ub[:] = rub
         red.search.refresh()
-        res = red.search.run(rlb.copy(), rub.copy(), self.node_limit)
+        res = red.search.run(rlb, rub.copy(), self.node_limit)
         if res.x is not None:
             z = np.empty(p.n)
             z[free] = res.x
@@ -732,6 +820,17 @@ class BranchAndBound:
             res.objective = p.objective(z)
         res.time_s = time.perf_counter() - t0
         return res
+
+    def _snap(self, lb: np.ndarray, ub: np.ndarray, idx: np.ndarray) -> bool:
+        """Snap the bounds of event deviations inward onto the grid; False if empty."""
+        g = self._grid
+        k_lo = np.searchsorted(g, lb[idx] - 1e-9, side="left")
+        k_hi = np.searchsorted(g, ub[idx] + 1e-9, side="right") - 1
+        if (k_lo >= g.size).any() or (k_hi < 0).any() or (k_lo > k_hi).any():
+            return False
+        lb[idx] = g[k_lo]
+        ub[idx] = g[k_hi]
+        return True
 
 
 # ----------------------------------------------------------------------------------------------

@@ -714,38 +714,54 @@ class FollowerMLD:
         else:
             lb[self.ie] = ub[self.ie] = 0.0
             lb[self.it] = ub[self.it] = float(self.neg_log_p[self.M // 2])
+        vthr = prm.moving_speed_mps
+        dv0 = 1 if v_mps > vthr else 0
+        rh, rl = self._row_slices["mode_v_hi"], self._row_slices["mode_v_lo"]
+        Lv = Ls[rh]
+        # -- moving guard: speed bounds over the input box, then the comfort-implied bounds
+        # on u (valid on the feasible set), then again with the tighter inputs
+        u_lo = np.full(N, umin)
+        u_hi = np.full(N, umax)
+        moving = np.zeros(N, dtype=bool)
+        for _ in range(2):
+            lb[self.iu], ub[self.iu] = u_lo, u_hi
+            _, _, v_lo, v_hi = self._intervals(v_mps, a_mps2, u_lo, u_hi)
+            aff_lo, aff_hi = _affine_bounds(Lv, lt[rh], lb[uv], ub[uv])
+            vl = np.maximum(v_lo[1:N], aff_lo)
+            vh = np.minimum(v_hi[1:N], aff_hi)
+            moving[0] = dv0 == 1
+            moving[1:] = vl > vthr
+            # while moving, EB means u = u_min, so the upper comfort bound is never relaxed:
+            # u(k) <= u(k-1) + t_s u_max along every prefix of moving steps
+            prev = u_prev_mps2
+            uh = [umax] * N
+            for k, mv in enumerate(moving.tolist()):
+                if mv:
+                    prev = prev + ts * umax
+                    if prev > umax:
+                        prev = umax
+                    uh[k] = prev
+                else:
+                    prev = umax
+            u_hi[:] = uh
+        lb[self.iu], ub[self.iu] = u_lo, u_hi
         box_lo = lb[uv]
         box_hi = ub[uv]
-        # ego interval propagation (valid on the feasible set: a, v clipped to their bounds)
-        x_lo, x_hi, v_lo, v_hi = self._intervals(v_mps, a_mps2)
-        vthr = prm.moving_speed_mps
-        # moving guard
-        dv0 = 1 if v_mps > vthr else 0
-        lb[self.idv[0]] = ub[self.idv[0]] = dv0
-        Lv = Ls[self._row_slices["mode_v_hi"]]
-        aff_lo, aff_hi = _affine_bounds(Lv, lt[self._row_slices["mode_v_hi"]], box_lo, box_hi)
-        vl = np.maximum(v_lo[1:N], aff_lo)
-        vh = np.minimum(v_hi[1:N], aff_hi)
+        x_lo, x_hi, v_lo, v_hi = self._intervals(v_mps, a_mps2, u_lo, u_hi)
         Mh = np.maximum(vh - vthr, 0.0)
         ml = np.minimum(vl - vthr, 0.0)
-        rh, rl = self._row_slices["mode_v_hi"], self._row_slices["mode_v_lo"]
         qp.G[rh, self.idv[1:]] = -Mh
         qp.G[rl, self.idv[1:]] = ml
         hl[rl] = ml + vthr - lt[rl]
         hu[rh] = vthr - lt[rh]
-        for k in range(1, N):
-            fixed = True
-            if vl[k - 1] > vthr:
-                lb[self.idv[k]] = ub[self.idv[k]] = 1.0
-            elif vh[k - 1] < vthr:
-                lb[self.idv[k]] = ub[self.idv[k]] = 0.0
-            else:
-                lb[self.idv[k]], ub[self.idv[k]] = 0.0, 1.0
-                fixed = False
-            if fixed:  # the mode rows are implied by the bounds that fixed the mode
-                hu[rh[k - 1]] = _INF
-                hl[rl[k - 1]] = -_INF
-        # emergency-braking mode
+        lb[self.idv[0]] = ub[self.idv[0]] = dv0
+        one, zero = vl > vthr, vh < vthr
+        lb[self.idv[1:]] = one
+        ub[self.idv[1:]] = ~zero
+        fixed = one | zero  # the mode rows are then implied by the bounds that fixed the mode
+        hu[rh[fixed]] = _INF
+        hl[rl[fixed]] = -_INF
+        # -- emergency-braking mode
         if ref_active:
             g0 = self._g0(theta)
             de0 = 1 if g0 <= 0.0 else 0
@@ -768,18 +784,12 @@ class FollowerMLD:
             qp.G[rhi, self.ide[1:]] = Mh
             hu[rhi] = Mh - lt[rhi]
             lb[self.ide[0]] = ub[self.ide[0]] = de0
-            for k in range(1, N):
-                fixed = True
-                if ghi[k - 1] < 0.0:
-                    lb[self.ide[k]] = ub[self.ide[k]] = 1.0
-                elif glo[k - 1] > 0.0:
-                    lb[self.ide[k]] = ub[self.ide[k]] = 0.0
-                else:
-                    lb[self.ide[k]], ub[self.ide[k]] = 0.0, 1.0
-                    fixed = False
-                if fixed:  # implied by the bounds that fixed the mode
-                    hl[rlo[k - 1]] = -_INF
-                    hu[rhi[k - 1]] = _INF
+            one, zero = ghi < 0.0, glo > 0.0
+            lb[self.ide[1:]] = one
+            ub[self.ide[1:]] = ~zero
+            fixed = one | zero  # implied by the bounds that fixed the mode
+            hl[rlo[fixed]] = -_INF
+            hu[rhi[fixed]] = _INF
         else:
             de0 = 0
             lb[self.ide] = ub[self.ide] = 0.0
@@ -787,12 +797,31 @@ class FollowerMLD:
                 r = self._row_slices[kind]
                 hl[r] = -_INF
                 hu[r] = _INF
-        # comfort rows, relaxed by delta_e
-        du_max = umax - umin
-        mup = np.full(N, max(0.0, du_max - ts * umax))
-        mdn = np.full(N, max(0.0, ts * umin + du_max))
-        mup[0] = max(0.0, umax - u_prev_mps2 - ts * umax)
-        mdn[0] = max(0.0, ts * umin - (umin - u_prev_mps2))
+        # -- comfort-implied lower input bounds along the prefix of steps that cannot be EB
+        never_eb = (ub[self.ide] == 0.0).tolist()
+        prev = u_prev_mps2
+        ul = [umin] * N
+        for k in range(N):
+            if never_eb[k]:
+                prev = prev + ts * umin
+                if prev < umin:
+                    prev = umin
+                ul[k] = prev
+            else:
+                prev = umin
+        u_lo[:] = ul
+        lb[self.iu] = u_lo
+        # -- emergency braking forces u = u_min: u(k) <= u_min + D_k (2 - delta_e - delta_v)
+        dk = u_hi - umin
+        eb = self._row_slices["eb"]
+        qp.G[eb, self.ide] = dk
+        qp.G[eb, self.idv] = dk
+        hu[eb] = umin + 2.0 * dk - lt[eb]
+        # -- comfort rows, relaxed by delta_e (big-M from the input bounds)
+        u_hi_prev = np.r_[u_prev_mps2, u_hi[:-1]]
+        u_lo_prev = np.r_[u_prev_mps2, u_lo[:-1]]
+        mdn = np.maximum(0.0, ts * umin - (umin - u_hi_prev))
+        mup = np.maximum(0.0, u_hi - u_lo_prev - ts * umax)
         # while moving, EB mode means u = u_min: the upper comfort bound then holds by itself,
         # so it needs no relaxation (exact, and a much tighter relaxation)
         mup[lb[self.idv] == 1.0] = 0.0
@@ -810,34 +839,42 @@ class FollowerMLD:
         g = self._g_expr[0]
         return float(g.ct @ theta)
 
-    def _intervals(self, v0: float, a0: float) -> tuple[np.ndarray, ...]:
-        """Interval bounds of the ego's x and v over k = 0..N on the feasible set (a clipped to its
-        hard bounds, v to v_max; v >= 0 is soft)."""
+    def _intervals(self, v0: float, a0: float, u_lo: np.ndarray,
+                   u_hi: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Interval bounds of the ego's x and v over k = 0..N on the feasible set, for inputs in
+        ``[u_lo, u_hi]`` (a clipped to its hard bounds, v to v_max; v >= 0 is soft)."""
         prm = self.params
         N, ts = self.N, prm.step_s
-        f = prm.driveline_bandwidth_per_s
-        x_lo = np.zeros(N + 1)
-        x_hi = np.zeros(N + 1)
-        v_lo = np.zeros(N + 1)
-        v_hi = np.zeros(N + 1)
-        v_lo[0] = v_hi[0] = v0
-        al = ah = a0
-        c1 = 1.0 - ts * f
-        umin, umax = prm.input_min_mps2, prm.input_max_mps2
+        tf = ts * prm.driveline_bandwidth_per_s
+        c1 = 1.0 - tf
+        amin, amax, vmax = prm.accel_min_mps2, prm.accel_max_mps2, prm.speed_max_mps
+        ul, uh = u_lo.tolist(), u_hi.tolist()
+        xl = xh = 0.0
+        vl = vh = float(v0)
+        al = ah = float(a0)
+        out = [0.0] * (4 * (N + 1))
+        out[2 * (N + 1)] = vl
+        out[3 * (N + 1)] = vh
         for k in range(N):
-            x_lo[k + 1] = x_lo[k] + ts * v_lo[k]
-            x_hi[k + 1] = x_hi[k] + ts * v_hi[k]
+            xl += ts * vl
+            xh += ts * vh
             # v >= 0 is soft (slack s_v): no clipping from below
-            vl = min(v_lo[k] + ts * al, prm.speed_max_mps)
-            vh = min(v_hi[k] + ts * ah, prm.speed_max_mps)
-            v_lo[k + 1], v_hi[k + 1] = min(vl, vh), max(vl, vh)
+            vl2 = vl + ts * al
+            vh2 = vh + ts * ah
+            vl = vl2 if vl2 < vmax else vmax
+            vh = vh2 if vh2 < vmax else vmax
             if c1 >= 0.0:
-                al2, ah2 = c1 * al + ts * f * umin, c1 * ah + ts * f * umax
+                al2, ah2 = c1 * al + tf * ul[k], c1 * ah + tf * uh[k]
             else:
-                al2, ah2 = c1 * ah + ts * f * umin, c1 * al + ts * f * umax
-            al = min(max(al2, prm.accel_min_mps2), prm.accel_max_mps2)
-            ah = max(min(ah2, prm.accel_max_mps2), prm.accel_min_mps2)
-        return x_lo, x_hi, v_lo, v_hi
+                al2, ah2 = c1 * ah + tf * ul[k], c1 * al + tf * uh[k]
+            al = amin if al2 < amin else (amax if al2 > amax else al2)
+            ah = amin if ah2 < amin else (amax if ah2 > amax else ah2)
+            out[k + 1] = xl
+            out[N + 2 + k] = xh
+            out[2 * (N + 1) + k + 1] = vl
+            out[3 * (N + 1) + k + 1] = vh
+        arr = np.array(out).reshape(4, N + 1)
+        return arr[0], arr[1], arr[2], arr[3]
 
     # ------------------------------------------------------------------------------------------
     # views of the solution and the export
