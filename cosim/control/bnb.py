@@ -155,12 +155,18 @@ _OK, _INFEASIBLE, _FAILED = 0, 1, 2
 
 
 class _PIQPNodes:
-    """PIQP's dense solver set up once on a problem; per node only the bounds change."""
+    """PIQP set up once on a problem; per tick new data, per node only the bounds change.
+
+    ``sparse``: PIQP's sparse solver on a fixed sparsity pattern (the union of the nonzeros
+    seen so far; a new nonzero triggers a new setup). The scipy matrices are built at setup
+    only; per tick their ``data`` arrays are overwritten in place.
+    """
 
     def __init__(self, prob: NodeProblem, eps: float, primal_inf: float = 1e-9,
-                 max_iter: int = 200):
+                 max_iter: int = 200, sparse: bool = False):
         self.prob = prob
-        s = piqp.DenseSolver()
+        self.sparse = sparse
+        s = piqp.SparseSolver() if sparse else piqp.DenseSolver()
         st = s.settings
         st.eps_abs = eps
         st.eps_rel = eps * 1e-1
@@ -174,12 +180,58 @@ class _PIQPNodes:
         self.solver = s
         self._setup = False
         self.stale = True
+        self._pmask = self._gmask = self._amask = None
+
+    @staticmethod
+    def _csc(mask: np.ndarray) -> tuple[Any, np.ndarray]:
+        import scipy.sparse as sps
+
+        cols, rows = np.nonzero(mask.T)
+        nr, nc = mask.shape
+        flat = cols * nr + rows  # Fortran-order flat index, column-major order
+        indptr = np.r_[0, np.cumsum(np.bincount(cols, minlength=nc))]
+        mat = sps.csc_matrix((np.zeros(flat.size), rows.astype(np.int32),
+                              indptr.astype(np.int32)), shape=mask.shape)
+        return mat, flat
+
+    def _sparse_refresh(self) -> None:
+        p = self.prob
+        pm = np.triu(p.P) != 0.0
+        np.fill_diagonal(pm, True)
+        gm = p.G != 0.0
+        am = (p.A != 0.0) if p.A is not None else None
+        grow = (not self._setup or np.any(pm & ~self._pmask) or np.any(gm & ~self._gmask)
+                or (am is not None and np.any(am & ~self._amask)))
+        if grow:
+            self._pmask = pm if self._pmask is None else (pm | self._pmask)
+            self._gmask = gm if self._gmask is None else (gm | self._gmask)
+            if am is not None:
+                self._amask = am if self._amask is None else (am | self._amask)
+            self._Pm, self._pf = self._csc(self._pmask)
+            self._Gm, self._gf = self._csc(self._gmask)
+            if am is not None:
+                self._Am, self._af = self._csc(self._amask)
+        np.take(p.P.ravel(order="F"), self._pf, out=self._Pm.data)
+        np.take(p.G.ravel(order="F"), self._gf, out=self._Gm.data)
+        A = None
+        if am is not None:
+            np.take(np.asfortranarray(p.A).ravel(order="F"), self._af, out=self._Am.data)
+            A = self._Am
+        if grow:
+            lbf = np.where(np.isfinite(p.lb), p.lb, -1e30)
+            ubf = np.where(np.isfinite(p.ub), p.ub, 1e30)
+            self.solver.setup(self._Pm, p.c, A, p.b, self._Gm, p.hl, p.hu, lbf, ubf)
+            self._setup = True
+        else:
+            self.solver.update(P=self._Pm, c=p.c, A=A, b=p.b, G=self._Gm, h_l=p.hl, h_u=p.hu)
 
     def refresh(self) -> None:
         p = self.prob
-        lbf = np.where(np.isfinite(p.lb), p.lb, -1e30)
-        ubf = np.where(np.isfinite(p.ub), p.ub, 1e30)
-        if not self._setup:
+        if self.sparse:
+            self._sparse_refresh()
+        elif not self._setup:
+            lbf = np.where(np.isfinite(p.lb), p.lb, -1e30)
+            ubf = np.where(np.isfinite(p.ub), p.ub, 1e30)
             self.solver.setup(p.P, p.c, p.A, p.b, p.G, p.hl, p.hu, lbf, ubf)
             self._setup = True
         else:
@@ -268,7 +320,7 @@ class _Search:
 
     def __init__(self, prob: NodeProblem, node_solver: str, eps: float, feas_tol: float,
                  rel_gap: float, abs_gap: float, branching: str = "first",
-                 propagate: bool | str = True):
+                 propagate: bool | str = True, piqp_backend: str = "dense"):
         self.problem = prob
         self.feas_tol = feas_tol
         self.int_tol = 1e-6
@@ -277,7 +329,8 @@ class _Search:
         self.rel_gap = rel_gap
         self.abs_gap = abs_gap
         self._eps = eps
-        self._piqp = _PIQPNodes(prob, eps)
+        self._sparse = piqp_backend == "sparse"
+        self._piqp = _PIQPNodes(prob, eps, sparse=self._sparse)
         # second opinion when a node runs into PIQP's iteration limit (in practice: infeasible
         # nodes whose certificate the strict tolerance does not accept): looser infeasibility
         # tolerance, more iterations; set up only when first needed
@@ -310,6 +363,16 @@ class _Search:
         with np.errstate(invalid="ignore"):
             self._hu_tol = p.hu + tol * (1.0 + np.abs(p.hu))
             self._hl_tol = p.hl - tol * (1.0 + np.abs(p.hl))
+        self._prop_ready = False
+        self._piqp.stale = True
+        if self._piqp2 is not None:
+            self._piqp2.stale = True
+        if self._daqp is not None:
+            self._daqp.stale = True
+
+    def _prepare_propagation(self) -> None:
+        """The per-tick matrices of the bound propagation (built on first use)."""
+        p = self.problem
         G = p.G
         self._Gp = np.maximum(G, 0.0)
         self._Gn = np.minimum(G, 0.0)
@@ -334,11 +397,7 @@ class _Search:
         with np.errstate(invalid="ignore"):
             self._hu_prop = self._hu_tol + ptol
             self._hl_prop = self._hl_tol - ptol
-        self._piqp.stale = True
-        if self._piqp2 is not None:
-            self._piqp2.stale = True
-        if self._daqp is not None:
-            self._daqp.stale = True
+        self._prop_ready = True
 
     # -- helpers -------------------------------------------------------------------------------
 
@@ -347,7 +406,8 @@ class _Search:
         if st != _FAILED:
             return st, z, 1
         if self._piqp2 is None:
-            self._piqp2 = _PIQPNodes(self.problem, self._eps, primal_inf=1e-7, max_iter=500)
+            self._piqp2 = _PIQPNodes(self.problem, self._eps, primal_inf=1e-7, max_iter=500,
+                                     sparse=self._sparse)
         st, z = self._piqp2.solve(lb, ub)
         return st, z, 2
 
@@ -369,6 +429,8 @@ class _Search:
         J = self._J
         if J.size == 0 or p.G.shape[0] == 0:
             return True
+        if not self._prop_ready:
+            self._prepare_propagation()
         lo_inf, hi_inf = self._lo_inf, self._hi_inf
         ni = self._nJi
         for _ in range(3):
@@ -438,8 +500,9 @@ class _Search:
             zr[ev.e_index] = self._grid[j]
             zr[ev.t_index] = self._phi[self._gi, j]
         tol = self.feas_tol
-        if np.any(zr < lb - tol * (1.0 + np.abs(lb))) or np.any(zr > ub + tol * (1.0 + np.abs(ub))):
-            return None
+        # integers and events are rounded onto bounds that are integral / on the grid; the QP's
+        # continuous values are within their bounds up to its tolerance: project them
+        np.clip(zr, lb, ub, out=zr)
         gz = p.G @ zr
         with np.errstate(invalid="ignore"):
             hi_v = np.maximum(gz - self._hu_tol, 0.0)
@@ -654,15 +717,21 @@ class BranchAndBound:
     branching : {"first", "most"}
         Which fractional integer to branch on: the first in index order (default) or the most
         fractional; event deviations are branched once the integers are integral.
-    propagate : bool or "all"
+    propagate : bool or "all", optional
         Bound propagation on the rows before the root QP (tightens integer and event bounds,
-        may prove infeasibility); ``"all"``: before every node's QP.
+        may prove infeasibility); ``"all"``: before every node's QP. Default: on with PIQP
+        nodes (fewer nodes), off with DAQP nodes (they are cheaper than the propagation).
+    piqp_backend : {"dense", "sparse"}
+        PIQP's dense solver or its sparse one (on a fixed sparsity pattern).
     """
 
     def __init__(self, problem: NodeProblem, *, node_solver: str = "piqp",
                  node_limit: int = 5000, eps: float = 1e-9, feas_tol: float = 1e-8,
                  rel_gap: float = 1e-9, abs_gap: float = 1e-9, max_structures: int = 256,
-                 branching: str = "first", propagate: bool | str = True):
+                 branching: str = "first", propagate: bool | str | None = None,
+                 piqp_backend: str = "sparse"):
+        if piqp_backend not in ("dense", "sparse"):
+            raise ValueError(f"piqp_backend must be 'dense' or 'sparse', got {piqp_backend!r}")
         if node_solver not in ("piqp", "daqp"):
             raise ValueError(f"node_solver must be 'piqp' or 'daqp', got {node_solver!r}")
         if node_solver == "daqp" and not daqp_available():
@@ -670,9 +739,11 @@ class BranchAndBound:
         self.problem = problem
         self.node_solver = node_solver
         self.node_limit = int(node_limit)
+        if propagate is None:  # pays off where node QPs are expensive
+            propagate = node_solver == "piqp"
         self._opts = {"node_solver": node_solver, "eps": eps, "feas_tol": feas_tol,
                       "rel_gap": rel_gap, "abs_gap": abs_gap, "branching": branching,
-                      "propagate": propagate}
+                      "propagate": propagate, "piqp_backend": piqp_backend}
         self.feas_tol = feas_tol
         self.max_structures = int(max_structures)
         self._cache: dict[bytes, _Reduced] = {}

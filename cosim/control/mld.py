@@ -610,11 +610,30 @@ class FollowerMLD:
         self.qp = NodeProblem(P=Pm, c=cv, G=Gm, hl=hl, hu=hu, lb=lbv, ub=ubv,
                               integer=integer, events=events)
         self._uv = np.r_[self.iu, self.ie]
+        self._nuv = N + Gn
+        assert np.array_equal(self._uv, np.arange(self._nuv))
         self._sigma = np.zeros(Gn)
         self._scale = np.ones(N + Gn)
         self._r0 = np.zeros(len(res))
         self._tick: TickData | None = None
         self._lt = np.zeros(self.m_core)
+        # with 0 <= 1 - t_s f <= 1 the ego's a, v, x are monotone in every input: interval
+        # propagation over the input box is then exact (the affine bounds add nothing)
+        self._monotone = 0.0 <= 1.0 - ts * f <= 1.0
+        # g(k) = x_p(k) - x(k) - (1 + m) tau v(k) - const, k = 1..N-1: the mean of x_p(k) minus
+        # the constant as a map of theta, and the events' spread as a map of sigma
+        self._g_cm = (1 + self.n_unheard) * prm.headway_s
+        g_const = (prm.length_m + self.n_unheard * (prm.standstill_m + prm.length_m)
+                   + prm.standstill_m - prm.eb_threshold_m)
+        xm = np.zeros((max(N - 1, 0), n_t))
+        xs = np.zeros((max(N - 1, 0), Gn))
+        for k in range(1, N):
+            xm[k - 1, th["xp0"]] = 1.0
+            xm[k - 1, self._th_mu[:k]] = ts
+            xm[k - 1, th["one"]] = -g_const
+            xs[k - 1, :k] = ts * self.grid[-1]
+        self._xp_mean_map = xm
+        self._xp_spread_map = xs
 
     # ------------------------------------------------------------------------------------------
     # per tick
@@ -692,15 +711,16 @@ class FollowerMLD:
         r0 = self._Rt @ theta
         self._r0 = r0
         Pc = self._P_unit * np.outer(scale, scale)
-        qp.P[np.ix_(uv, uv)] = Pc
-        qp.c[uv] = scale * (2.0 * (self._R.T @ (self._w * r0)))
+        nuv = self._nuv  # u and e are the first N + G variables
+        qp.P[:nuv, :nuv] = Pc
+        qp.c[:nuv] = scale * (2.0 * (self._R.T @ (self._w * r0)))
         self._const = float(self._w @ (r0 * r0))
         # constraint rows
         lt = self._Lt @ theta
         self._lt = lt
         Ls = self._L * scale
         m = self.m_core
-        qp.G[:m, uv] = Ls
+        qp.G[:m, :nuv] = Ls
         hl = self._lo - lt
         hu = self._hi - lt
 
@@ -726,9 +746,11 @@ class FollowerMLD:
         for _ in range(2):
             lb[self.iu], ub[self.iu] = u_lo, u_hi
             _, _, v_lo, v_hi = self._intervals(v_mps, a_mps2, u_lo, u_hi)
-            aff_lo, aff_hi = _affine_bounds(Lv, lt[rh], lb[uv], ub[uv])
-            vl = np.maximum(v_lo[1:N], aff_lo)
-            vh = np.minimum(v_hi[1:N], aff_hi)
+            vl, vh = v_lo[1:N], v_hi[1:N]
+            if not self._monotone:
+                aff_lo, aff_hi = _affine_bounds(Lv, lt[rh], lb[uv], ub[uv])
+                vl = np.maximum(vl, aff_lo)
+                vh = np.minimum(vh, aff_hi)
             moving[0] = dv0 == 1
             moving[1:] = vl > vthr
             # while moving, EB means u = u_min, so the upper comfort bound is never relaxed:
@@ -766,18 +788,19 @@ class FollowerMLD:
             g0 = self._g0(theta)
             de0 = 1 if g0 <= 0.0 else 0
             rlo, rhi = self._row_slices["mode_e_lo"], self._row_slices["mode_e_hi"]
-            Lg = Ls[rlo]
-            glo, ghi = _affine_bounds(Lg, lt[rlo], box_lo, box_hi)
-            # interval bound: g = x_p - x - (1 + m) tau v - const
-            cm = (1 + self.n_unheard) * prm.headway_s
-            xp_mean = theta[4] + ts * np.r_[0.0, np.cumsum(theta[self._th_mu][:N])]
-            xp_spread = ts * np.r_[0.0, np.cumsum(np.abs(self._sigma) * self.grid[-1])]
-            const = (prm.length_m + self.n_unheard * (prm.standstill_m + prm.length_m)
-                     + prm.standstill_m - prm.eb_threshold_m)
-            gh_int = xp_mean + xp_spread - x_lo - cm * v_lo - const
-            gl_int = xp_mean - xp_spread - x_hi - cm * v_hi - const
-            ghi = np.minimum(ghi, gh_int[1:N])
-            glo = np.maximum(glo, gl_int[1:N])
+            # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
+            cm = self._g_cm
+            xp_mean = self._xp_mean_map @ theta
+            xp_spread = self._xp_spread_map @ self._sigma
+            ego_lo = x_lo[1:N] + cm * v_lo[1:N]
+            ego_hi = x_hi[1:N] + cm * v_hi[1:N]
+            ghi = xp_mean + xp_spread - ego_lo
+            glo = xp_mean - xp_spread - ego_hi
+            if not self._monotone:
+                Lg = Ls[rlo]
+                aglo, aghi = _affine_bounds(Lg, lt[rlo], box_lo, box_hi)
+                ghi = np.minimum(ghi, aghi)
+                glo = np.maximum(glo, aglo)
             Mh = np.maximum(ghi, 0.0)
             ml = np.minimum(glo, 0.0)
             qp.G[rlo, self.ide[1:]] = -ml
@@ -818,8 +841,12 @@ class FollowerMLD:
         qp.G[eb, self.idv] = dk
         hu[eb] = umin + 2.0 * dk - lt[eb]
         # -- comfort rows, relaxed by delta_e (big-M from the input bounds)
-        u_hi_prev = np.r_[u_prev_mps2, u_hi[:-1]]
-        u_lo_prev = np.r_[u_prev_mps2, u_lo[:-1]]
+        u_hi_prev = np.empty(N)
+        u_hi_prev[0] = u_prev_mps2
+        u_hi_prev[1:] = u_hi[:-1]
+        u_lo_prev = np.empty(N)
+        u_lo_prev[0] = u_prev_mps2
+        u_lo_prev[1:] = u_lo[:-1]
         mdn = np.maximum(0.0, ts * umin - (umin - u_hi_prev))
         mup = np.maximum(0.0, u_hi - u_lo_prev - ts * umax)
         # while moving, EB mode means u = u_min: the upper comfort bound then holds by itself,
