@@ -22,7 +22,8 @@ block              size    meaning
 ``e``              G       the reference predecessor's speed deviation at k = 0..N-1, in
                            units of its forecast std (``e_k = c' w_k``)
 ``s``              1       slack of the soft gap constraint d(k) + s >= 0 (m)
-``s_v``            1       slack of the soft lower speed bound v(k) + s_v >= 0 (m/s)
+``s_v``            1       slack of the soft speed bounds v(k) + s_v >= 0, v(k) - s_v <= v_max
+                           (m/s)
 ``delta_e``        N       emergency-braking mode at k = 0..N-1 (1 iff gap error + d_under <= 0)
 ``delta_v``        N       moving guard at k = 0..N-1 (1 iff v(k) > 2 |a_min| t_s)
 ``w``              G M     one-hot uncontrollable events, group k = step k (k = 0..N-1)
@@ -521,8 +522,12 @@ class FollowerMLD:
         amin, amax = prm.accel_min_mps2, prm.accel_max_mps2
         umin, umax = prm.input_min_mps2, prm.input_max_mps2
         block("accel", [add("accel", ea[k], amin, amax) for k in range(1, N + 1)])
-        block("speed", [add("speed", ev[k], 0.0, prm.speed_max_mps, sv_coef=1.0)
-                        for k in range(1, N + 1)])
+        # both speed bounds are soft, with one slack s_v: v + s_v >= 0 and v - s_v <= v_max
+        # (a hard v_max with the comfort bound is infeasible when accelerating close to it)
+        block("speed_lo", [add("speed_lo", ev[k], 0.0, _INF, sv_coef=1.0)
+                           for k in range(1, N + 1)])
+        block("speed_hi", [add("speed_hi", ev[k], -_INF, prm.speed_max_mps, sv_coef=-1.0)
+                           for k in range(1, N + 1)])
         if self.ref is not None:
             block("gap", [add("gap", self._d_expr[k], 0.0, _INF, 1.0) for k in range(1, N + 1)])
             block("mode_e_lo", [add("mode_e_lo", self._g_expr[k], 0.0, _INF)
@@ -869,12 +874,12 @@ class FollowerMLD:
     def _intervals(self, v0: float, a0: float, u_lo: np.ndarray,
                    u_hi: np.ndarray) -> tuple[np.ndarray, ...]:
         """Interval bounds of the ego's x and v over k = 0..N on the feasible set, for inputs in
-        ``[u_lo, u_hi]`` (a clipped to its hard bounds, v to v_max; v >= 0 is soft)."""
+        ``[u_lo, u_hi]`` (a clipped to its hard bounds; both speed bounds are soft)."""
         prm = self.params
         N, ts = self.N, prm.step_s
         tf = ts * prm.driveline_bandwidth_per_s
         c1 = 1.0 - tf
-        amin, amax, vmax = prm.accel_min_mps2, prm.accel_max_mps2, prm.speed_max_mps
+        amin, amax = prm.accel_min_mps2, prm.accel_max_mps2
         ul, uh = u_lo.tolist(), u_hi.tolist()
         xl = xh = 0.0
         vl = vh = float(v0)
@@ -885,11 +890,9 @@ class FollowerMLD:
         for k in range(N):
             xl += ts * vl
             xh += ts * vh
-            # v >= 0 is soft (slack s_v): no clipping from below
-            vl2 = vl + ts * al
-            vh2 = vh + ts * ah
-            vl = vl2 if vl2 < vmax else vmax
-            vh = vh2 if vh2 < vmax else vmax
+            # the speed bounds are soft (slack s_v): no clipping
+            vl += ts * al
+            vh += ts * ah
             if c1 >= 0.0:
                 al2, ah2 = c1 * al + tf * ul[k], c1 * ah + tf * uh[k]
             else:
