@@ -70,6 +70,17 @@ def test_stopped_vehicle_that_must_brake_is_feasible() -> None:
     assert cmd.solved and ctl.failures == 0
 
 
+def test_accelerating_close_to_the_speed_limit_stays_solvable() -> None:
+    """A hard v_max with the comfort bound was infeasible here; it is soft (slack s_v)."""
+    ctl = SMPCController(1, (0,), PRM)
+    v0 = PRM.speed_max_mps - 1.1
+    b = _belief(0, 100.0 + PRM.length_m + 60.0, np.full(N + 1, PRM.speed_max_mps))
+    cmd = ctl.tick(_obs(100.0, v0, 2.9, 3.0, {0: b}))
+    assert cmd.solved and cmd.info["status"] == STATUS_CODES["optimal"]
+    assert cmd.info["slack_speed_mps"] > 0.0  # the model cannot stop accelerating in time
+    assert cmd.u_mps2 == pytest.approx(3.0 + TS * PRM.input_min_mps2, abs=1e-6)  # max decrease
+
+
 def test_gp_belief_activates_events_and_chance_constraint_holds() -> None:
     # 8 m more than the desired gap, same speed: the events that would close the gap (the
     # predecessor slowing down) lower the tracking cost
