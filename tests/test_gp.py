@@ -1,0 +1,502 @@
+"""Tests of cosim.gp: the RBF Gaussian-process speed model, its LOO-CV fit and forecasts."""
+
+from __future__ import annotations
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+from scipy.optimize import minimize
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+from cosim.gp import (
+    FitStatus,
+    GPFitOptions,
+    GPFitter,
+    GPModel,
+    fit_gp,
+    fit_gp_batch,
+    forecast,
+    loo_objective,
+)
+
+TIMES_S = np.array([-0.4, -0.3, -0.2, -0.1, 0.0])
+HORIZON_S = np.arange(1, 9) * 0.1
+MEANS = ("zero", "centred", "linear")
+
+
+# ---------------------------------------------------------------------------------------------
+# realistic speed windows
+
+
+def driveline_trace(
+    u_of_t, duration_s: float, v0_mps: float = 27.0, f_bw: float = 10.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Speeds of one vehicle with a' = f (u - a), v >= 0, sampled every 0.1 s (1 ms Euler)."""
+    dt = 1e-3
+    n = round(duration_s / dt)
+    v, a = v0_mps, 0.0
+    times, speeds = [], []
+    for k in range(n + 1):
+        t = k * dt
+        if k % 100 == 0:
+            times.append(t)
+            speeds.append(v)
+        a += dt * f_bw * (u_of_t(t) - a)
+        v = max(v + dt * a, 0.0)
+        if v == 0.0 and a < 0.0:
+            a = 0.0
+    return np.array(times), np.array(speeds)
+
+
+def window(speeds: np.ndarray, end_index: int) -> np.ndarray:
+    return speeds[end_index - 4 : end_index + 1].copy()
+
+
+def _braking_speeds() -> np.ndarray:
+    _, v = driveline_trace(lambda t: -4.0 if t >= 1.0 else 0.0, 6.0)
+    return v
+
+
+def _accel_speeds() -> np.ndarray:
+    _, v = driveline_trace(lambda t: 3.0 if t >= 1.0 else 0.0, 4.0, v0_mps=10.0)
+    return v
+
+
+def realistic_windows() -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(7)
+    braking = _braking_speeds()
+    accel = _accel_speeds()
+    return {
+        "constant": np.full(5, 27.0),
+        "braking_onset": window(braking, 13),  # the -4 m/s^2 step at 1.0 s, lagged by f
+        "braking_steady": window(braking, 30),
+        "noisy": 27.0 + rng.normal(0.0, 0.05, 5),
+        "noisy_braking": window(braking, 25) + rng.normal(0.0, 0.03, 5),
+        "accelerating": window(accel, 20),
+        "standstill": np.zeros(5),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# predictions against scikit-learn
+
+
+def _sklearn_latent(t, y, gamma, noise, signal, tq):
+    kernel = ConstantKernel(signal**2, "fixed") * RBF(gamma, "fixed") + WhiteKernel(
+        noise**2, "fixed"
+    )
+    gpr = GaussianProcessRegressor(kernel, optimizer=None, alpha=0.0, normalize_y=False)
+    gpr.fit(t[:, None], y)
+    mean, cov = gpr.predict(tq[:, None], return_cov=True)
+    _, std = gpr.predict(tq[:, None], return_std=True)
+    # the WhiteKernel adds noise^2 to k(t*, t*): remove it to get the latent quantities
+    return mean, std**2 - noise**2, cov - noise**2 * np.eye(tq.size)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("mean", MEANS)
+def test_predict_matches_sklearn(seed: int, mean: str) -> None:
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(-0.5, 0.0, 5))
+    v = 20.0 + rng.normal(0.0, 1.0, 5)
+    gamma, noise, signal = rng.uniform(0.1, 3.0), rng.uniform(0.01, 0.5), rng.uniform(0.5, 2.0)
+    tq = np.sort(rng.uniform(-0.6, 1.0, 7))
+    model = GPModel(t, v, gamma_s=gamma, noise_mps=noise, signal_mps=signal, mean=mean)
+    # the same mean function by hand
+    if mean == "zero":
+        m_train, m_query = np.zeros(5), np.zeros(7)
+    elif mean == "centred":
+        m_train, m_query = np.full(5, v.mean()), np.full(7, v.mean())
+    else:
+        c1, c0 = np.polyfit(t, v, 1)
+        m_train, m_query = c0 + c1 * t, c0 + c1 * tq
+    sk_mean, sk_var, sk_cov = _sklearn_latent(t, v - m_train, gamma, noise, signal, tq)
+    mu, std = model.predict(tq)
+    np.testing.assert_allclose(mu, sk_mean + m_query, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(std**2, sk_var, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(model.cov(tq), sk_cov, rtol=0, atol=1e-9)
+    # forecast() returns the same mean and std
+    f_mu, f_std, _ = forecast(model, tq, 0.0)
+    np.testing.assert_allclose(f_mu, mu, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(f_std, std, rtol=0, atol=1e-12)
+
+
+def test_predict_with_alpha_as_noise_matches_sklearn() -> None:
+    """sklearn's alpha adds noise to the training diagonal only: its std is then latent."""
+    rng = np.random.default_rng(11)
+    v = rng.normal(0.0, 1.0, 5)
+    model = GPModel(TIMES_S, v, gamma_s=0.7, noise_mps=0.2, mean="zero")
+    gpr = GaussianProcessRegressor(ConstantKernel(1.0, "fixed") * RBF(0.7, "fixed"),
+                                   optimizer=None, alpha=0.2**2)  # fmt: skip
+    gpr.fit(TIMES_S[:, None], v)
+    sk_mu, sk_std = gpr.predict(HORIZON_S[:, None], return_std=True)
+    mu, std = model.predict(HORIZON_S)
+    np.testing.assert_allclose(mu, sk_mu, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(std, sk_std, atol=1e-9, rtol=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# the LOO objective
+
+
+def _explicit_loo(t, v, gamma, noise, signal, mean):
+    """Refit on 4 points, log density of the 5th (latent variance + noise^2), summed."""
+    if mean == "zero":
+        y = v.copy()
+    elif mean == "centred":
+        y = v - v.mean()
+    else:
+        c1, c0 = np.polyfit(t, v, 1)
+        y = v - (c0 + c1 * t)
+    total = 0.0
+    for i in range(t.size):
+        keep = np.arange(t.size) != i
+        m = GPModel(t[keep], y[keep], gamma_s=gamma, noise_mps=noise, signal_mps=signal,
+                    mean="zero")  # fmt: skip
+        mu, std = m.predict(t[i])
+        var = float(std) ** 2 + noise**2
+        total += -0.5 * math.log(2 * math.pi * var) - (y[i] - float(mu)) ** 2 / (2 * var)
+    return total
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("mean", MEANS)
+def test_loo_closed_form_equals_explicit_refits(seed: int, mean: str) -> None:
+    rng = np.random.default_rng(100 + seed)
+    v = 25.0 + np.cumsum(rng.normal(0.0, 0.2, 5))
+    gamma, noise, signal = rng.uniform(0.1, 2.0), rng.uniform(0.02, 0.5), rng.uniform(0.5, 2.0)
+    expected = _explicit_loo(TIMES_S, v, gamma, noise, signal, mean)
+    val2, _ = loo_objective(TIMES_S, v, [gamma, noise], mean=mean, signal_mps=signal)
+    val3, _ = loo_objective(TIMES_S, v, [gamma, noise, signal], mean=mean)
+    assert abs(float(val2) - expected) < 1e-10 * max(1.0, abs(expected))
+    assert abs(float(val3) - expected) < 1e-10 * max(1.0, abs(expected))
+
+
+def test_loo_batched_equals_single() -> None:
+    rng = np.random.default_rng(5)
+    v = 20 + rng.normal(0, 0.3, (6, 5))
+    params = np.exp(rng.uniform(-1, 1, (6, 2)))
+    vals, grads = loo_objective(TIMES_S, v, params)
+    for b in range(6):
+        val, grad = loo_objective(TIMES_S, v[b], params[b])
+        assert vals[b] == pytest.approx(float(val), rel=1e-13)
+        np.testing.assert_allclose(grads[b], grad, rtol=1e-12, atol=1e-13)
+
+
+def _central(v: np.ndarray, x: np.ndarray, j: int, h: float, mean: str) -> float:
+    e = np.zeros(x.size)
+    e[j] = h
+    up, _ = loo_objective(TIMES_S, v, np.exp(x + e), mean=mean)
+    dn, _ = loo_objective(TIMES_S, v, np.exp(x - e), mean=mean)
+    return (float(up) - float(dn)) / (2 * h)
+
+
+@pytest.mark.parametrize("mean", MEANS)
+@pytest.mark.parametrize("p", [2, 3])
+def test_gradient_matches_central_differences(mean: str, p: int) -> None:
+    rng = np.random.default_rng(p * 10 + len(mean))
+    for _ in range(3):
+        v = 25.0 + np.cumsum(rng.normal(0.0, 0.3, 5))
+        x = np.log([rng.uniform(0.1, 3.0), rng.uniform(0.01, 0.5), rng.uniform(0.5, 2.0)][:p])
+        _, grad = loo_objective(TIMES_S, v, np.exp(x), mean=mean)
+
+        # Richardson-extrapolated central differences (truncation O(h^4))
+        fd = np.array(
+            [(4 * _central(v, x, j, 1e-4, mean) - _central(v, x, j, 2e-4, mean)) / 3
+             for j in range(p)]
+        )  # fmt: skip
+        np.testing.assert_allclose(grad, fd, rtol=1e-7, atol=1e-7)
+
+
+# ---------------------------------------------------------------------------------------------
+# the fit
+
+
+def _grid_max(v: np.ndarray, mean: str = "centred", learn_signal: bool = False, m: int = 160):
+    opts = GPFitOptions()
+    axes = [np.geomspace(*opts.gamma_bounds_s, m), np.geomspace(*opts.noise_bounds_mps, m)]
+    if learn_signal:
+        axes = [np.geomspace(*b, 40) for b in
+                (opts.gamma_bounds_s, opts.noise_bounds_mps, opts.signal_bounds_mps)]  # fmt: skip
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+    vals, _ = loo_objective(TIMES_S, v, grid, mean=mean)
+    return float(np.max(vals))
+
+
+@pytest.mark.parametrize("name", list(realistic_windows()))
+@pytest.mark.parametrize("mean", ["centred", "linear"])
+def test_fit_at_least_as_good_as_grid_search(name: str, mean: str) -> None:
+    v = realistic_windows()[name]
+    model = fit_gp(TIMES_S, v, mean=mean)
+    assert model.fit_ok
+    assert model.fit_status in (FitStatus.CONVERGED, FitStatus.STALLED)
+    ours, _ = loo_objective(TIMES_S, v, [model.gamma_s, model.noise_mps], mean=mean)
+    assert float(ours) >= _grid_max(v, mean) - 1e-6
+    # inside the bounds
+    opts = GPFitOptions()
+    assert opts.gamma_bounds_s[0] <= model.gamma_s <= opts.gamma_bounds_s[1]
+    assert opts.noise_bounds_mps[0] <= model.noise_mps <= opts.noise_bounds_mps[1]
+
+
+@pytest.mark.parametrize("name", ["braking_onset", "noisy", "accelerating"])
+def test_fit_with_learned_signal_beats_3d_grid(name: str) -> None:
+    v = realistic_windows()[name]
+    model = fit_gp(TIMES_S, v, learn_signal=True)
+    ours, _ = loo_objective(TIMES_S, v, list(model.params))
+    assert float(ours) >= _grid_max(v, learn_signal=True) - 1e-6
+
+
+def test_fit_matches_scipy_lbfgsb_on_a_well_posed_window() -> None:
+    v = realistic_windows()["noisy_braking"]
+    model = fit_gp(TIMES_S, v)
+    opts = GPFitOptions()
+    bounds = np.log([opts.gamma_bounds_s, opts.noise_bounds_mps])
+
+    def neg(x: np.ndarray) -> tuple[float, np.ndarray]:
+        val, g = loo_objective(TIMES_S, v, np.exp(x))
+        return -float(val), -g
+
+    x0 = np.log([model.gamma_s, model.noise_mps]) + 0.3
+    res = minimize(neg, x0, jac=True, method="L-BFGS-B", bounds=bounds,
+                   options={"ftol": 1e-15, "gtol": 1e-10})  # fmt: skip
+    ours, _ = loo_objective(TIMES_S, v, [model.gamma_s, model.noise_mps])
+    assert float(ours) >= -res.fun - 1e-8
+    np.testing.assert_allclose(np.log(model.params[:2]), res.x, atol=1e-4)
+
+
+def test_plain_warm_started_cg_is_local_and_the_seed_grid_fixes_it() -> None:
+    """The LOO objective of 5 samples can be bimodal: a local CG from a poor start stays put."""
+    v = realistic_windows()["noisy"]
+    best = _grid_max(v)
+    plain = fit_gp(TIMES_S, v, init=(20.0, 0.05), grid_points=None)
+    seeded = fit_gp(TIMES_S, v, init=(20.0, 0.05))
+    plain_val, _ = loo_objective(TIMES_S, v, plain.params[:2])
+    seeded_val, _ = loo_objective(TIMES_S, v, seeded.params[:2])
+    assert float(seeded_val) >= best - 1e-6
+    assert float(plain_val) < best - 0.1  # a different, worse local optimum
+
+
+def test_warm_start_from_the_optimum_needs_no_iteration() -> None:
+    v = realistic_windows()["braking_onset"]
+    first = fit_gp(TIMES_S, v)
+    again = fit_gp(TIMES_S, v, init=first)
+    assert again.fit_iterations == 0
+    np.testing.assert_allclose(again.params, first.params, rtol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# behaviour
+
+
+def test_constant_speed_forecasts_that_speed_with_small_std() -> None:
+    for speed in (27.0, 0.0, 13.4):
+        model = fit_gp(TIMES_S, np.full(5, speed))
+        mu, std, pos = forecast(model, HORIZON_S, 100.0)
+        np.testing.assert_allclose(mu, speed, rtol=0, atol=1e-9)
+        assert np.all(std < 0.01)
+        np.testing.assert_allclose(pos, 100.0 + speed * HORIZON_S, rtol=0, atol=1e-9)
+        # the optimum of constant data is at the bounds: longest length-scale, least noise
+        assert model.gamma_s == GPFitOptions().gamma_bounds_s[1]
+        assert model.noise_mps == GPFitOptions().noise_bounds_mps[0]
+
+
+def test_linear_mean_tracks_a_steady_deceleration() -> None:
+    braking = _braking_speeds()
+    end = 30  # 2 s after the -4 m/s^2 step: the driveline transient is over
+    model = fit_gp(TIMES_S, window(braking, end), mean="linear")
+    truth = braking[end + 1 : end + 8]  # the next 0.7 s
+    mu, std = model.predict(HORIZON_S[:7])
+    assert np.max(np.abs(mu - truth)) < 0.01
+    assert model.mean_coefficients[1] == pytest.approx(-4.0, abs=0.01)
+
+
+def test_centred_mean_reverts_under_steady_deceleration() -> None:
+    """The documented default behaviour: the trend is continued over the horizon, slightly
+    under-predicting the drop, and the far forecast reverts to the sample mean."""
+    braking = _braking_speeds()
+    end = 30
+    v = window(braking, end)
+    truth = braking[end + 1 : end + 8]
+    centred = fit_gp(TIMES_S, v)
+    assert 3.0 < centred.gamma_s < 10.0
+    err = centred.predict(HORIZON_S[:7])[0] - truth
+    assert np.all(err > 0)  # under-predicts the speed drop ...
+    assert np.all(np.diff(err) > 0)  # ... increasingly with the horizon
+    assert err[0] < 0.005
+    assert 0.01 < err[-1] < 0.1  # 0.04 m/s at 0.7 s for -4 m/s^2
+    far_mu, _ = centred.predict(1e3)
+    assert float(far_mu) == pytest.approx(v.mean(), abs=1e-9)  # and reverts to the sample mean
+
+
+@pytest.mark.parametrize("name", ["braking_onset", "noisy", "accelerating", "noisy_braking"])
+@pytest.mark.parametrize("mean", MEANS)
+def test_std_grows_with_horizon(name: str, mean: str) -> None:
+    model = fit_gp(TIMES_S, realistic_windows()[name], mean=mean)
+    _, std = model.predict(np.arange(0, 9) * 0.1)
+    assert np.all(np.diff(std) > 0)
+
+
+@pytest.mark.parametrize("mean", MEANS)
+def test_position_equals_numeric_integral_of_mean(mean: str) -> None:
+    v = realistic_windows()["braking_onset"]
+    model = fit_gp(TIMES_S, v, mean=mean)
+    queries = np.array([0.0, 0.05, 0.3, 0.8, 2.5, -0.2])
+    pos = model.position(12.5, queries)
+    for q, p in zip(queries, pos, strict=True):
+        integral, _ = quad(lambda s: float(model.predict(s)[0]), 0.0, q, epsabs=1e-13, epsrel=1e-13)
+        assert p == pytest.approx(12.5 + integral, abs=1e-9)
+    _, _, pos_f = forecast(model, queries, 12.5)
+    np.testing.assert_allclose(pos_f, pos, rtol=0, atol=1e-12)
+    assert model.position(12.5, 0.3).shape == ()
+
+
+DEGENERATE = {
+    "zeros": np.zeros(5),
+    "constant": np.full(5, 31.0),
+    "huge_constant": np.full(5, 1e300),
+    "tiny": np.array([1e-300, 2e-300, 0.0, 5e-301, 1e-300]),
+    "alternating_1e6": np.array([1e6, -1e6, 1e6, -1e6, 1e6]),
+    "ramp_1e8": np.linspace(1e8, 2e8, 5),
+    "step": np.array([0.0, 0.0, 0.0, 0.0, 30.0]),
+    "overflow": np.array([0.0, 1e200, 0.0, -1e200, 0.0]),
+}
+
+
+@pytest.mark.parametrize("name", list(DEGENERATE))
+@pytest.mark.parametrize("mean", MEANS)
+@pytest.mark.parametrize("learn_signal", [False, True])
+def test_degenerate_inputs_never_raise(name: str, mean: str, learn_signal: bool) -> None:
+    v = DEGENERATE[name]
+    model = fit_gp(TIMES_S, v, mean=mean, learn_signal=learn_signal)
+    model.forecast(HORIZON_S, 0.0)
+    batch = fit_gp_batch(TIMES_S, np.stack([v, np.full(5, 20.0)]), mean=mean,
+                         learn_signal=learn_signal)  # fmt: skip
+    assert batch.ok[1]
+    assert bool(batch.ok[0]) == model.fit_ok
+    opts = GPFitOptions(learn_signal=learn_signal)
+    lo, hi = opts.log_bounds()
+    assert np.all(np.log(batch.params) >= lo - 1e-12) and np.all(np.log(batch.params) <= hi + 1e-12)
+    if model.fit_ok:
+        assert np.isfinite(batch.loo_log_prob[0])
+
+
+def test_numerical_trouble_keeps_the_init_and_is_flagged() -> None:
+    v = DEGENERATE["overflow"]
+    model = fit_gp(TIMES_S, v, init=(0.7, 0.2), mean="zero")
+    assert not model.fit_ok
+    assert model.fit_status == FitStatus.FALLBACK
+    assert model.params[:2] == (0.7, 0.2)
+    batch = fit_gp_batch(TIMES_S, np.stack([np.full(5, 3.0), v, v]), [[1.0, 0.1], [0.7, 0.2],
+                         [0.3, 0.05]], mean="zero")  # fmt: skip
+    np.testing.assert_array_equal(batch.ok, [True, False, False])
+    np.testing.assert_allclose(batch.params[1:], [[0.7, 0.2], [0.3, 0.05]])
+    assert np.isnan(batch.loo_log_prob[1])
+    # constant speeds are not trouble
+    assert fit_gp(TIMES_S, np.zeros(5)).fit_ok
+
+
+def test_validation_errors_name_the_argument() -> None:
+    with pytest.raises(ValueError, match="speeds_mps"):
+        fit_gp(TIMES_S, np.ones(4))
+    with pytest.raises(ValueError, match="speeds_mps"):
+        fit_gp(TIMES_S, [1.0, 2.0, np.nan, 3.0, 4.0])
+    with pytest.raises(ValueError, match="times_s"):
+        fit_gp([0.0, np.inf, 1.0, 2.0, 3.0], np.ones(5))
+    with pytest.raises(ValueError, match="times_s"):
+        fit_gp(np.zeros((5, 1)), np.ones(5))
+    with pytest.raises(ValueError, match="init"):
+        fit_gp(TIMES_S, np.ones(5), init=(1.0, -0.1))
+    with pytest.raises(ValueError, match="init_params"):
+        fit_gp_batch(TIMES_S, np.ones((3, 5)), np.ones((2, 2)))
+    with pytest.raises(ValueError, match="speeds_mps"):
+        fit_gp_batch(TIMES_S, np.ones(5))
+    with pytest.raises(ValueError, match="gamma_bounds_s"):
+        fit_gp(TIMES_S, np.ones(5), gamma_bounds_s=(1.0, 0.1))
+    with pytest.raises(ValueError, match="mean"):
+        fit_gp(TIMES_S, np.ones(5), mean="quadratic")
+    with pytest.raises(TypeError, match="gama_bounds_s"):
+        fit_gp(TIMES_S, np.ones(5), gama_bounds_s=(1.0, 2.0))
+    with pytest.raises(ValueError, match="gamma_s"):
+        GPModel(TIMES_S, np.ones(5), gamma_s=0.0, noise_mps=0.1)
+    with pytest.raises(ValueError, match="noise_mps"):
+        GPModel(TIMES_S, np.ones(5), gamma_s=1.0, noise_mps=-1.0)
+    model = GPModel(TIMES_S, np.ones(5), gamma_s=1.0, noise_mps=0.1)
+    with pytest.raises(ValueError, match="times_s"):
+        model.predict([0.1, np.nan])
+
+
+def test_model_is_immutable_and_picklable() -> None:
+    model = fit_gp(TIMES_S, realistic_windows()["braking_onset"])
+    with pytest.raises(AttributeError):
+        model.gamma_s = 3.0  # type: ignore[misc]
+    with pytest.raises(ValueError):
+        model.speeds_mps[0] = 1.0
+    clone = pickle.loads(pickle.dumps(model))
+    assert clone.params == model.params
+    np.testing.assert_allclose(clone.forecast(HORIZON_S, 1.0), model.forecast(HORIZON_S, 1.0),
+                               rtol=1e-12, atol=1e-12)  # fmt: skip
+    assert (model.mean, model.times_s.shape) == ("centred", (5,))
+
+
+# ---------------------------------------------------------------------------------------------
+# batch = row by row
+
+
+def test_batch_equals_row_by_row() -> None:
+    rng = np.random.default_rng(21)
+    braking, accel = _braking_speeds(), _accel_speeds()
+    rows = [window(braking, k) for k in (8, 11, 12, 14, 20, 40)]
+    rows += [window(accel, k) for k in (10, 12, 30)]
+    rows += [27.0 + rng.normal(0, 0.05, 5), np.zeros(5), np.full(5, 25.0)]
+    speeds = (
+        np.stack(rows) + rng.normal(0.0, 0.01, (len(rows), 5)) * (np.arange(len(rows)) % 2)[:, None]
+    )
+    init = np.exp(rng.uniform(np.log([0.1, 0.002]), np.log([10.0, 0.5]), (len(rows), 2)))
+    for mean in MEANS:
+        batch = fit_gp_batch(TIMES_S, speeds, init, mean=mean)
+        fitter = GPFitter(TIMES_S, mean=mean)
+        for b in range(len(rows)):
+            single = fit_gp(TIMES_S, speeds[b], init=tuple(init[b]), mean=mean)
+            np.testing.assert_allclose(batch.params[b], single.params[:2], rtol=1e-6, atol=0)
+            assert int(batch.status[b]) == single.fit_status
+            model_b = batch.model(b)
+            np.testing.assert_allclose(
+                model_b.forecast(HORIZON_S, 3.0),
+                single.forecast(HORIZON_S, 3.0),
+                rtol=1e-9,
+                atol=1e-9,
+            )
+            np.testing.assert_allclose(fitter.fit(speeds[b], init[b]).params, single.params,
+                                       rtol=0, atol=0)  # fmt: skip
+        assert batch.ok.all()
+
+
+def test_batch_model_matches_a_freshly_built_model() -> None:
+    v = np.stack(list(realistic_windows().values()))
+    batch = fit_gp_batch(TIMES_S, v)
+    for b in range(len(batch)):
+        fresh = GPModel(TIMES_S, v[b], *batch.model(b).params)
+        np.testing.assert_allclose(
+            batch.model(b).forecast(HORIZON_S, 0.0),
+            fresh.forecast(HORIZON_S, 0.0),
+            rtol=1e-10,
+            atol=1e-10,
+        )
+
+
+def test_batch_warm_start_sequence_is_stable() -> None:
+    """Fitting a moving window with warm starts, as the simulator does, converges every row."""
+    braking = _braking_speeds()
+    accel = _accel_speeds()
+    fitter = GPFitter(TIMES_S)
+    prev = None
+    for end in range(4, 40):
+        speeds = np.stack([window(braking, end), window(accel, end)])
+        fit = fitter.fit_batch(speeds, prev)
+        assert fit.ok.all()
+        assert np.all(np.isin(fit.status, [FitStatus.CONVERGED, FitStatus.STALLED]))
+        prev = fit.params
