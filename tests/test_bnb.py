@@ -18,8 +18,8 @@ def _rel(a: float, b: float) -> float:
     return abs(a - b) / max(1.0, abs(b))
 
 
-def _small_instances(horizon: int, count: int, seed: int):
-    prm = MLDParams(horizon_steps=horizon, event_grid_points=5)
+def _small_instances(horizon: int, count: int, seed: int, points: int = 5):
+    prm = MLDParams(horizon_steps=horizon, event_grid_points=points)
     rng = np.random.default_rng(seed)
     cache: dict = {}
     out = []
@@ -31,10 +31,12 @@ def _small_instances(horizon: int, count: int, seed: int):
     return out
 
 
-@pytest.mark.parametrize("horizon,count,seed", [(2, 40, 0), (3, 10, 1)])
-def test_optimum_equals_exhaustive_enumeration(horizon: int, count: int, seed: int) -> None:
+@pytest.mark.parametrize("horizon,count,seed,points", [(2, 40, 0, 5), (3, 25, 1, 5),
+                                                       (2, 15, 2, 11)])
+def test_optimum_equals_exhaustive_enumeration(horizon: int, count: int, seed: int,
+                                               points: int) -> None:
     checked_events = 0
-    for mld, case, ex in _small_instances(horizon, count, seed):
+    for mld, case, ex in _small_instances(horizon, count, seed, points):
         ref = enumerate_miqp(ex, max_assignments=10**6)
         assert ref["status"] == "optimal"
         # the generic entry point on the exported matrices
@@ -59,6 +61,29 @@ def test_optimum_equals_exhaustive_enumeration(horizon: int, count: int, seed: i
         checked_events += int(np.any(ex.ub[ex.extras["event_groups"]] > 0.5)
                               and ref["assignments"] > 2 ** 4)
     assert checked_events >= count // 3
+
+
+def test_presolve_is_exact_and_unpresolved_modes_match_enumeration() -> None:
+    """Without the mode presolve the modes at k >= 1 are free (harder instances): the optimum
+    still equals enumeration, and equals the presolved problem's optimum."""
+    prm = MLDParams(horizon_steps=3, event_grid_points=5)
+    rng = np.random.default_rng(6)
+    cache: dict = {}
+    free_modes = 0
+    for _ in range(20):
+        case = random_case(rng, prm)
+        mld = build_mld(case, prm, cache)
+        apply_case(mld, case, presolve=False)
+        ex = mld.export()
+        ref = enumerate_miqp(ex, max_assignments=10**6)
+        res = bnb.solve(ex)
+        assert _rel(res.objective, ref["objective"]) < 1e-6
+        apply_case(mld, case, presolve=True)
+        pre = bnb.solve(mld.export())
+        assert _rel(pre.objective, ref["objective"]) < 1e-6
+        free_modes += int(np.sum(ex.ub[np.r_[mld.ide[1:], mld.idv[1:]]]
+                                 > ex.lb[np.r_[mld.ide[1:], mld.idv[1:]]]))
+    assert free_modes == 20 * 4
 
 
 def test_enumeration_can_fail_the_comparison() -> None:

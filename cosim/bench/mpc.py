@@ -156,9 +156,10 @@ def build_mld(case: Case, params: MLDParams, cache: dict | None = None) -> Follo
     return mld
 
 
-def apply_case(mld: FollowerMLD, case: Case) -> Any:
+def apply_case(mld: FollowerMLD, case: Case, presolve: bool = True) -> Any:
     """Write a case into its MLD; returns the :class:`~cosim.control.mld.TickData`."""
-    return mld.update(case.v_mps, case.a_mps2, case.u_prev_mps2, case.x_m, case.beliefs)
+    return mld.update(case.v_mps, case.a_mps2, case.u_prev_mps2, case.x_m, case.beliefs,
+                      presolve=presolve)
 
 
 def case_to_arrays(case: Case) -> dict[str, np.ndarray]:
@@ -249,8 +250,8 @@ def enumerate_miqp(miqp: MIQP, max_assignments: int = 20_000) -> dict[str, Any]:
     """Brute force: fix every integer assignment, solve the QP (PIQP), keep the best.
 
     One-hot event groups (extras ``event_groups``) are enumerated as groups. Returns a dict
-    with ``status`` (``optimal``, ``infeasible`` or ``too_large``), ``x``, ``objective``,
-    ``assignments`` and ``time_s``.
+    with ``status`` (``optimal``, ``infeasible``, ``too_large``, or ``inexact`` when some QP
+    could not be solved), ``x``, ``objective``, ``assignments``, ``failures`` and ``time_s``.
     """
     t0 = time.perf_counter()
     blocks = _integer_choices(miqp)
@@ -273,9 +274,12 @@ def enumerate_miqp(miqp: MIQP, max_assignments: int = 20_000) -> dict[str, Any]:
     solver = piqp.DenseSolver()
     st = solver.settings
     st.eps_abs, st.eps_rel, st.eps_primal_inf = 1e-10, 1e-11, 1e-9
+    # PIQP's relative duality gap is scaled by large terms: rely on the absolute gap
+    st.eps_duality_gap_abs, st.eps_duality_gap_rel = 1e-9, 1e-14
     lbc = np.where(np.isfinite(miqp.lb[cont]), miqp.lb[cont], -1e30)
     ubc = np.where(np.isfinite(miqp.ub[cont]), miqp.ub[cont], 1e30)
     setup = False
+    failures = 0
     best, best_x = math.inf, None
     xi = np.zeros(n)
     for combo in itertools.product(*blocks) if blocks else [()]:
@@ -293,6 +297,25 @@ def enumerate_miqp(miqp: MIQP, max_assignments: int = 20_000) -> dict[str, Any]:
         else:
             solver.update(c=cc, b=bb, h_u=hh)
         status = solver.solve()
+        if status not in (piqp.PIQP_SOLVED, piqp.PIQP_PRIMAL_INFEASIBLE):
+            # a second attempt with a looser absolute duality gap before giving up
+            retry = piqp.DenseSolver()
+            rs = retry.settings
+            rs.eps_abs, rs.eps_rel, rs.eps_primal_inf = 1e-9, 1e-10, 1e-9
+            rs.eps_duality_gap_abs, rs.eps_duality_gap_rel = 1e-7, 1e-14
+            rs.max_iter = 500
+            retry.setup(Pcc, cc, Ac, bb, Gc, np.full(hh.size, -np.inf), hh, lbc, ubc)
+            status = retry.solve()
+            if status == piqp.PIQP_SOLVED:
+                x = xi.copy()
+                x[cont] = retry.result.x
+                obj = miqp.objective(x)
+                if obj < best:
+                    best, best_x = obj, x
+                continue
+            if status != piqp.PIQP_PRIMAL_INFEASIBLE:
+                failures += 1
+            continue
         if status != piqp.PIQP_SOLVED:
             continue
         x = xi.copy()
@@ -300,8 +323,11 @@ def enumerate_miqp(miqp: MIQP, max_assignments: int = 20_000) -> dict[str, Any]:
         obj = miqp.objective(x)
         if obj < best:
             best, best_x = obj, x
-    return {"status": "optimal" if best_x is not None else "infeasible", "x": best_x,
-            "objective": best, "assignments": count, "time_s": time.perf_counter() - t0}
+    status = "optimal" if best_x is not None else "infeasible"
+    if failures:
+        status = "inexact"
+    return {"status": status, "x": best_x, "objective": best, "assignments": count,
+            "failures": failures, "time_s": time.perf_counter() - t0}
 
 
 def scip_available() -> bool:

@@ -170,8 +170,11 @@ class _PIQPNodes:
         st = s.settings
         st.eps_abs = eps
         st.eps_rel = eps * 1e-1
+        # PIQP's relative duality gap is scaled by large terms (|x'Px|, |h'z|, ...): with
+        # 1e-9 it declared solved a QP whose gap was 5e-5 absolute; keep the relative test
+        # out of the way and rely on the absolute one
         st.eps_duality_gap_abs = eps
-        st.eps_duality_gap_rel = eps * 1e-1
+        st.eps_duality_gap_rel = 1e-14
         # PIQP's default (1e-4) declared feasible nodes infeasible; much tighter (1e-12) let
         # infeasible nodes run into the iteration limit
         st.eps_primal_inf = primal_inf
@@ -181,6 +184,7 @@ class _PIQPNodes:
         self._setup = False
         self.stale = True
         self._pmask = self._gmask = self._amask = None
+        self.dual_obj = -_INF
 
     @staticmethod
     def _csc(mask: np.ndarray) -> tuple[Any, np.ndarray]:
@@ -245,6 +249,7 @@ class _PIQPNodes:
         s.update(x_l=lb, x_u=ub)
         status = s.solve()
         if status == piqp.PIQP_SOLVED:
+            self.dual_obj = float(s.result.info.dual_obj)
             return _OK, np.array(s.result.x, copy=True)
         if status == piqp.PIQP_PRIMAL_INFEASIBLE:
             return _INFEASIBLE, None
@@ -401,25 +406,31 @@ class _Search:
 
     # -- helpers -------------------------------------------------------------------------------
 
-    def _piqp_solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, int]:
+    def _piqp_solve(self, lb: np.ndarray,
+                    ub: np.ndarray) -> tuple[int, np.ndarray | None, int, float]:
         st, z = self._piqp.solve(lb, ub)
         if st != _FAILED:
-            return st, z, 1
+            return st, z, 1, self._piqp.dual_obj
         if self._piqp2 is None:
             self._piqp2 = _PIQPNodes(self.problem, self._eps, primal_inf=1e-7, max_iter=500,
                                      sparse=self._sparse)
         st, z = self._piqp2.solve(lb, ub)
-        return st, z, 2
+        return st, z, 2, self._piqp2.dual_obj
 
-    def _node(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, int]:
-        """Solve one node relaxation; returns (status, z, qp solves)."""
+    def _node(self, lb: np.ndarray,
+              ub: np.ndarray) -> tuple[int, np.ndarray | None, int, float]:
+        """Solve one node relaxation; returns (status, z, qp solves, dual bound).
+
+        The node's lower bound is the smaller of the primal objective and PIQP's dual
+        objective (an interior-point solution may stop slightly above the optimum); an
+        active-set solution (DAQP) is exact."""
         if self._daqp is None:
             return self._piqp_solve(lb, ub)
         st, z = self._daqp.solve(lb, ub)
         if st == _OK:
-            return st, z, 1
-        st2, z2, n2 = self._piqp_solve(lb, ub)
-        return st2, z2, 1 + n2
+            return st, z, 1, _INF
+        st2, z2, n2, dual = self._piqp_solve(lb, ub)
+        return st2, z2, 1 + n2, dual
 
     def _propagate(self, lb: np.ndarray, ub: np.ndarray) -> bool:
         """Bound propagation on the rows; tightens integer and event bounds in place (repeated
@@ -599,14 +610,15 @@ class _Search:
                 heapq.heappush(heap, (nb, depth_neg, 0, lb, ub))
                 break
             nodes += 1
-            st, z, n_qp = self._node(lb, ub)
+            st, z, n_qp, dual = self._node(lb, ub)
             qps += n_qp
             if st == _INFEASIBLE:
                 continue
             if st == _FAILED:
                 failures += 1
                 continue
-            obj = p.objective(z)
+            obj_p = p.objective(z)
+            obj = dual if dual < obj_p else obj_p  # the node's lower bound
             if obj >= inc - (abs_gap + rel_gap * abs(inc)):
                 continue
             zr = self._candidate(z, lb, ub)
@@ -614,8 +626,8 @@ class _Search:
                 objr = p.objective(zr)
                 if objr < inc:
                     inc, inc_z = objr, zr
-                if objr <= obj + abs_gap + rel_gap * abs(objr):
-                    continue  # the node is solved
+                if objr <= obj_p + abs_gap + rel_gap * abs(objr):
+                    continue  # the node is solved (its relaxation's solution is integral)
             j, left, right = self._select(z, lb, ub)
             if j < 0:
                 # nothing fractional, yet the rounded point is not feasible: numerical trouble

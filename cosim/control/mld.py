@@ -645,7 +645,7 @@ class FollowerMLD:
     # ------------------------------------------------------------------------------------------
 
     def update(self, v_mps: float, a_mps2: float, u_prev_mps2: float, x_m: float,
-               beliefs: dict[int, Belief] | None) -> TickData:
+               beliefs: dict[int, Belief] | None, *, presolve: bool = True) -> TickData:
         """Write one tick's data into the preallocated problem.
 
         Parameters
@@ -660,6 +660,10 @@ class FollowerMLD:
             Beliefs per in-neighbour; a missing one or ``source == "none"`` drops that
             neighbour's terms this tick (for the reference predecessor: its gap, modes and
             events as well).
+        presolve : bool
+            Fix the modes at k >= 1 whose sign the bounds decide (dropping their implied mode
+            rows) and tighten the input bounds implied by the comfort constraint. Off: only
+            the modes at k = 0 are fixed (a harder, equivalent problem, for testing).
 
         Returns
         -------
@@ -762,6 +766,8 @@ class FollowerMLD:
             # u(k) <= u(k-1) + t_s u_max along every prefix of moving steps
             prev = u_prev_mps2
             uh = [umax] * N
+            if not presolve:
+                break
             for k, mv in enumerate(moving.tolist()):
                 if mv:
                     prev = prev + ts * umax
@@ -783,6 +789,8 @@ class FollowerMLD:
         hu[rh] = vthr - lt[rh]
         lb[self.idv[0]] = ub[self.idv[0]] = dv0
         one, zero = vl > vthr, vh < vthr
+        if not presolve:
+            one[:] = zero[:] = False
         lb[self.idv[1:]] = one
         ub[self.idv[1:]] = ~zero
         fixed = one | zero  # the mode rows are then implied by the bounds that fixed the mode
@@ -813,6 +821,8 @@ class FollowerMLD:
             hu[rhi] = Mh - lt[rhi]
             lb[self.ide[0]] = ub[self.ide[0]] = de0
             one, zero = ghi < 0.0, glo > 0.0
+            if not presolve:
+                one[:] = zero[:] = False
             lb[self.ide[1:]] = one
             ub[self.ide[1:]] = ~zero
             fixed = one | zero  # implied by the bounds that fixed the mode
@@ -826,7 +836,7 @@ class FollowerMLD:
                 hl[r] = -_INF
                 hu[r] = _INF
         # -- comfort-implied lower input bounds along the prefix of steps that cannot be EB
-        never_eb = (ub[self.ide] == 0.0).tolist()
+        never_eb = (ub[self.ide] == 0.0).tolist() if presolve else [False] * N
         prev = u_prev_mps2
         ul = [umin] * N
         for k in range(N):
