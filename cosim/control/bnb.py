@@ -498,14 +498,16 @@ class _Search:
                 break
         return True
 
-    def _candidate(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
-        """The rounded (and repaired) relaxation solution if it satisfies every constraint."""
+    def _candidate(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                   snap_events: bool = True) -> np.ndarray | None:
+        """The rounded (and repaired) relaxation solution if it satisfies every constraint
+        (``snap_events=False``: integers only, the event deviations as they are)."""
         p = self.problem
         zr = z.copy()
         if self._int.size:
             zr[self._int] = np.round(z[self._int])
         ev = self._ev
-        if ev is not None:
+        if ev is not None and snap_events:
             e = z[ev.e_index]
             j = np.abs(e[:, None] - self._grid[None, :]).argmin(axis=1)
             zr[ev.e_index] = self._grid[j]
@@ -547,6 +549,21 @@ class _Search:
             if np.any(np.abs(p.A @ zr - p.b) > tol * (1.0 + np.abs(p.b))):
                 return None
         return zr
+
+    def _select_event(self, z: np.ndarray, lb: np.ndarray,
+                      ub: np.ndarray) -> tuple[int, float, float]:
+        """The event deviation farthest from the grid (index -1 if all are on it)."""
+        ev = self._ev
+        e = z[ev.e_index]
+        g = self._grid
+        d = np.abs(e[:, None] - g[None, :]).min(axis=1) / self._spacing
+        d = np.where(lb[ev.e_index] < ub[ev.e_index], d, 0.0)
+        j = int(np.argmax(d))
+        if d[j] <= 1e-9:
+            return -1, 0.0, 0.0
+        k = int(np.searchsorted(g, e[j]))  # g[k-1] < e <= g[k]
+        k = min(max(k, 1), g.size - 1)
+        return int(ev.e_index[j]), float(g[k - 1]), float(g[k])
 
     def _select(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[int, float, float]:
         """Branching variable (index, left upper bound, right lower bound); index -1: none.
@@ -628,7 +645,14 @@ class _Search:
                     inc, inc_z = objr, zr
                 if objr <= obj_p + abs_gap + rel_gap * abs(objr):
                     continue  # the node is solved (its relaxation's solution is integral)
-            j, left, right = self._select(z, lb, ub)
+            j = -1
+            if self._ev is not None and self._free_bin.size and \
+                    self._candidate(z, lb, ub, snap_events=False) is not None:
+                # the relaxation's optimum is attained with integral (repaired, cost-free)
+                # binaries: only the events are off-grid, branch on them
+                j, left, right = self._select_event(z, lb, ub)
+            if j < 0:
+                j, left, right = self._select(z, lb, ub)
             if j < 0:
                 # nothing fractional, yet the rounded point is not feasible: numerical trouble
                 failures += 1
