@@ -451,6 +451,7 @@ class GPModel:
             consts = _model_constants(
                 t, np.array([gamma]), np.array([signal]), alpha[None], linv[None]
             )
+        t, v = t.copy(), v.copy()  # (never freeze the caller's arrays)
         for arr in (t, v, alpha, linv, *consts):
             arr.setflags(write=False)
         self._init_trusted(

@@ -430,7 +430,13 @@ def test_validation_errors_name_the_argument() -> None:
 
 
 def test_model_is_immutable_and_picklable() -> None:
-    model = fit_gp(TIMES_S, realistic_windows()["braking_onset"])
+    speeds = realistic_windows()["braking_onset"]
+    times = TIMES_S.copy()
+    model = fit_gp(times, speeds)
+    given = GPModel(times, speeds, gamma_s=1.0, noise_mps=0.1)
+    fit_gp_batch(times, speeds[None, :])
+    assert times.flags.writeable and speeds.flags.writeable  # the caller's arrays are untouched
+    assert not given.times_s.flags.writeable and not given.speeds_mps.flags.writeable
     with pytest.raises(AttributeError):
         model.gamma_s = 3.0  # type: ignore[misc]
     with pytest.raises(ValueError):
@@ -473,6 +479,22 @@ def test_batch_equals_row_by_row() -> None:
             np.testing.assert_allclose(fitter.fit(speeds[b], init[b]).params, single.params,
                                        rtol=0, atol=0)  # fmt: skip
         assert batch.ok.all()
+
+
+def test_batch_equals_row_by_row_with_learned_signal() -> None:
+    windows = realistic_windows()
+    speeds = np.stack([windows[k] for k in ("braking_onset", "noisy", "accelerating", "constant")])
+    init = np.array([[1.0, 0.1, 1.0], [0.5, 0.02, 0.3], [3.0, 0.01, 2.0], [20.0, 1e-3, 0.01]])
+    batch = fit_gp_batch(TIMES_S, speeds, init, learn_signal=True)
+    for b in range(len(speeds)):
+        single = fit_gp(TIMES_S, speeds[b], init=tuple(init[b]), learn_signal=True)
+        np.testing.assert_allclose(batch.params[b], single.params, rtol=1e-6, atol=0)
+        assert batch.signal_mps[b] == single.signal_mps
+
+
+def test_empty_batch() -> None:
+    fit = fit_gp_batch(TIMES_S, np.zeros((0, 5)))
+    assert len(fit) == 0 and fit.params.shape == (0, 2) and fit.ok.shape == (0,)
 
 
 def test_batch_model_matches_a_freshly_built_model() -> None:

@@ -28,7 +28,7 @@ import numpy as np
 import scipy
 from scipy.optimize import minimize
 
-from cosim.gp import GPFitter, GPModel, forecast
+from cosim.gp import GPFitter, GPModel, forecast, loo_objective
 
 __all__ = ["main", "platoon_speed_trace", "report_markdown", "run_benchmark"]
 
@@ -199,6 +199,34 @@ def _stats_us(per_vehicle_s: np.ndarray) -> dict[str, float]:
             "mean_us": float(np.mean(us))}  # fmt: skip
 
 
+def _grid_gaps(
+    windows: np.ndarray, loo: dict[str, np.ndarray], stride: int, points: int = 100
+) -> dict[str, dict[str, float]]:
+    """How far each method's LOO optimum is below a fine grid search, on every stride-th instant.
+
+    The grid is ``points x points`` log-spaced over the default bounds (bounds included).
+    """
+    opts = GPFitter(_TIMES_S, grid_points=None).options
+    axes = [
+        np.geomspace(*opts.gamma_bounds_s, points),
+        np.geomspace(*opts.noise_bounds_mps, points),
+    ]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
+    gaps: dict[str, list[float]] = {k: [] for k in loo}
+    for k in range(0, windows.shape[0], stride):
+        for b in range(windows.shape[1]):
+            vals, _ = loo_objective(_TIMES_S, windows[k, b], grid)
+            best = float(np.max(vals))
+            for name, arr in loo.items():
+                gaps[name].append(best - float(arr[k, b]))
+    out = {}
+    for name, g in gaps.items():
+        a = np.asarray(g)
+        out[name] = {"windows": int(a.size), "frac_below_1e-4": float(np.mean(a > 1e-4)),
+                     "max_below": float(np.max(a))}  # fmt: skip
+    return out
+
+
 def run_benchmark(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
     """Time the naive scipy-CG baseline and the batched fit on synthetic platoon windows.
 
@@ -215,7 +243,8 @@ def run_benchmark(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
     dict
         Per workload: per-vehicle time of (fit + one forecast) for both methods (median, p95,
         mean, in us), the median ratio naive/ours, the cost of 6,000 fits, the fit quality
-        (LOO of ours minus naive), plus machine information.
+        (LOO of ours minus naive, and how often each method ends below a 100 x 100 grid
+        search), plus machine information.
     """
     rng = np.random.default_rng(20240601)
     workloads: dict[str, np.ndarray] = {"exact speeds": _windows(platoon_speed_trace())}
@@ -262,6 +291,12 @@ def run_benchmark(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
                 n_ev_ours.append(ours["evaluations"].ravel())
                 n_not_ok += int((~ours["ok"]).sum())
             nv, ov, of = np.concatenate(naive_t), np.concatenate(ours_t), np.concatenate(ours_fit_t)
+            plain = _time_ours(windows, GPFitter(_TIMES_S, grid_points=None))
+            quality = _grid_gaps(
+                windows,
+                {"naive": naive["loo"], "ours": ours["loo"], "ours_no_grid": plain["loo"]},
+                stride=20 if quick else 5,
+            )
             gap = np.concatenate(gaps)
             s_naive, s_ours = _stats_us(nv), _stats_us(ov)
             result["workloads"][name] = {
@@ -286,6 +321,8 @@ def run_benchmark(repeats: int = 3, quick: bool = False) -> dict[str, Any]:
                     "frac_ours_better_1e-3": float(np.mean(gap > 1e-3)),
                     "frac_ours_worse_1e-3": float(np.mean(gap < -1e-3)),
                 },
+                "below_fine_grid": quality,
+                "ours_no_grid_median_us": _stats_us(plain["per_instant_s"] / n_veh)["median_us"],
                 "fallback_rows": n_not_ok,
                 "meets_0p1ms_median": bool(s_ours["median_us"] <= 100.0),
             }
@@ -345,6 +382,24 @@ def report_markdown(result: dict[str, Any]) -> str:
             f"{100 * q['frac_ours_better_1e-3']:.1f} % / {100 * q['frac_ours_worse_1e-3']:.1f} % | "
             f"{w['fallback_rows']} |"
         )
+    lines += [
+        "",
+        "Fit quality against a 100 x 100 log-grid search of the same objective over the bounds "
+        "(every 5th beacon instant in full mode): share of windows whose fitted LOO is more "
+        "than 1e-4 nats below the grid maximum, and the largest shortfall. *ours, no grid* is "
+        "the same batched CG with the seed grid off (`grid_points=None`, the paper's plain "
+        "warm-started CG).",
+        "",
+        "| workload | naive scipy CG | ours | ours, no grid | ours, no grid: median us/vehicle |",
+        "|---|---|---|---|---:|",
+    ]
+    for name, w in result["workloads"].items():
+        q = w["below_fine_grid"]
+        cells = [
+            f"{100 * q[k]['frac_below_1e-4']:.1f} % (max {q[k]['max_below']:.2g})"
+            for k in ("naive", "ours", "ours_no_grid")
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {w['ours_no_grid_median_us']:.0f} |")
     lines += [
         "",
         f"One receiver forecast (`forecast(model, 8 times, x0)`) alone: "
