@@ -522,3 +522,42 @@ def test_batch_warm_start_sequence_is_stable() -> None:
         assert fit.ok.all()
         assert np.all(np.isin(fit.status, [FitStatus.CONVERGED, FitStatus.STALLED]))
         prev = fit.params
+
+
+def test_large_batch_uses_the_running_rows_only_and_matches_rows() -> None:
+    """Above 64 rows the objective is evaluated on the running rows only: same results."""
+    braking = _braking_speeds()
+    varying = np.stack([window(braking, k) for k in range(9, 19)])
+    speeds = np.concatenate([np.full((70, 5), 27.0), varying])
+    init = np.tile([20.0, 1e-3], (80, 1))
+    batch = fit_gp_batch(TIMES_S, speeds, init)
+    assert batch.ok.all()
+    for b in (0, 70, 75, 79):
+        single = fit_gp(TIMES_S, speeds[b], init=tuple(init[b]))
+        np.testing.assert_allclose(batch.params[b], single.params[:2], rtol=1e-6, atol=0)
+
+
+def test_max_iter_stops_early_with_valid_parameters() -> None:
+    v = realistic_windows()["noisy_braking"]
+    capped = fit_gp(TIMES_S, v, init=(5.0, 0.5), max_iter=1, grid_points=None)
+    full = fit_gp(TIMES_S, v, init=(5.0, 0.5), grid_points=None)
+    assert capped.fit_status == FitStatus.MAX_ITER and capped.fit_ok
+    assert capped.fit_iterations == 1
+    start, _ = loo_objective(TIMES_S, v, [5.0, 0.5])
+    mid, _ = loo_objective(TIMES_S, v, capped.params[:2])
+    end, _ = loo_objective(TIMES_S, v, full.params[:2])
+    assert float(start) < float(mid) <= float(end) + 1e-12
+
+
+def test_options_are_validated() -> None:
+    with pytest.raises(ValueError, match="grid_points"):
+        GPFitOptions(grid_points=(1, 5))
+    with pytest.raises(ValueError, match="max_iter"):
+        GPFitOptions(max_iter=-1)
+    with pytest.raises(ValueError, match="noise_bounds_mps"):
+        GPFitOptions(noise_bounds_mps=(0.0, 1.0))
+    with pytest.raises(ValueError, match="learn_signal"):
+        GPFitOptions(learn_signal="yes")  # type: ignore[arg-type]
+    opts = GPFitOptions(mean="linear", gamma_bounds_s=[0.1, 5])
+    assert opts.gamma_bounds_s == (0.1, 5.0)
+    assert fit_gp(TIMES_S, np.arange(5.0), options=opts).mean == "linear"
