@@ -646,10 +646,10 @@ class _Search:
                 if objr <= obj_p + abs_gap + rel_gap * abs(objr):
                     continue  # the node is solved (its relaxation's solution is integral)
             j = -1
-            if self._ev is not None and self._free_bin.size and \
-                    self._candidate(z, lb, ub, snap_events=False) is not None:
-                # the relaxation's optimum is attained with integral (repaired, cost-free)
-                # binaries: only the events are off-grid, branch on them
+            if self._ev is not None and self._free_bin.size and (
+                    zr is not None or self._candidate(z, lb, ub, snap_events=False) is not None):
+                # the relaxation's optimum is attained (or nearly, with the events snapped)
+                # with integral (repaired, cost-free) binaries: branch on the events
                 j, left, right = self._select_event(z, lb, ub)
             if j < 0:
                 j, left, right = self._select(z, lb, ub)
