@@ -488,10 +488,31 @@ class GPConfig(_Section):
     learn_signal: bool = param(False, "also learn the signal std s (paper: s = 1)")
     signal_mps: float = param(1.0, "signal std s of the RBF kernel", unit="m/s", gt=0.0,
                               le=100.0)
-    gamma_init_s: float = param(0.5, "initial length scale gamma", unit="s", gt=0.0, le=100.0)
-    noise_init_mps: float = param(0.05, "initial noise std gamma_noise", unit="m/s", gt=0.0,
-                                  le=10.0)
-    max_iter: int = param(20, "conjugate-gradient iterations per fit", ge=1, le=1000)
+    gamma_init_s: float = param(1.0, "length scale gamma of the first fit's start", unit="s",
+                                gt=0.0, le=100.0)
+    noise_init_mps: float = param(0.1, "noise std gamma_noise of the first fit's start",
+                                  unit="m/s", gt=0.0, le=10.0)
+    gamma_bounds_s: tuple[float, ...] = param([0.05, 20.0], "bounds of the length scale",
+                                              unit="s", gt=0.0, le=1000.0)
+    noise_bounds_mps: tuple[float, ...] = param([1e-3, 2.0], "bounds of the noise std",
+                                                unit="m/s", gt=0.0, le=100.0)
+    max_iter: int = param(50, "conjugate-gradient iterations per fit", ge=1, le=1000)
+    seed_grid: bool = param(True, "also start the CG from the best point of a coarse grid "
+                            "when it beats the warm start (the LOO objective of 5 samples is "
+                            "often bimodal); false = the paper's plain warm-started CG")
+
+    def _check(self) -> None:
+        for key in ("gamma_bounds_s", "noise_bounds_mps"):
+            b = getattr(self, key)
+            if len(b) != 2 or not b[0] < b[1]:
+                raise ConfigError(f"gp.{key} must be [low, high] with low < high, got "
+                                  f"{list(b)}", f"gp.{key}")
+        if not self.gamma_bounds_s[0] <= self.gamma_init_s <= self.gamma_bounds_s[1]:
+            raise ConfigError("gp.gamma_init_s must lie inside gp.gamma_bounds_s",
+                              "gp.gamma_init_s")
+        if not self.noise_bounds_mps[0] <= self.noise_init_mps <= self.noise_bounds_mps[1]:
+            raise ConfigError("gp.noise_init_mps must lie inside gp.noise_bounds_mps",
+                              "gp.noise_init_mps")
 
 
 GPConfig = _kw(GPConfig, "gp.")

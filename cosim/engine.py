@@ -19,7 +19,6 @@ Within one priority, vehicles run in id order.
 from __future__ import annotations
 
 import time
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,16 +97,10 @@ class RunTrace:
     predictions: list | None = None
 
 
-class _CountingEnv(Environment):
-    """A SimPy environment that counts processed events."""
-
-    def __init__(self):
-        super().__init__(initial_time=0)
-        self.processed = 0
-
-    def step(self):
-        self.processed += 1
-        return super().step()
+def _events_scheduled(env: Environment) -> int:
+    """Events scheduled so far (SimPy numbers them with a counter); -1 if unavailable."""
+    counter = getattr(env, "_eid", None)
+    return next(counter) if counter is not None else -1
 
 
 class Simulation:
@@ -181,8 +174,7 @@ class Simulation:
         self.predictor = Predictor(self.horizon, self.ts, fresh)
 
         # per-vehicle state
-        m = sc.gp.samples
-        self.history = [deque([v0] * m, maxlen=m) for _ in range(n)]
+        m = self.n_samples = sc.gp.samples
         self.u_prev = np.zeros(n)
         self.last_tick_us = [0] * n
         self.samples = [_readonly(np.full(m, v0)) for _ in range(n)]
@@ -191,6 +183,7 @@ class Simulation:
         self.seq = [0] * n
         self.gp_params = [self._initial_gp() for _ in range(n)]
         self.gp_fitted_at = [-1] * n
+        self.gp_models: list = [None] * n
         self.beacon_due: dict[int, list[int]] = {}
         self.gp_fits = 0
         self.gp_failures = 0
@@ -277,7 +270,7 @@ class Simulation:
 
     def _tick(self, now_us: int, k: int, i: int) -> None:
         plant = self.plant
-        x, v, a = (float(c) for c in plant.state[i])
+        x, v, a = plant.state[i].tolist()
         table = self.tables[i]
         beliefs = {}
         for j in self.in_nb[i]:
@@ -295,10 +288,16 @@ class Simulation:
         plant.u_mps2[i] = u
         self.u_prev[i] = u
         self.last_tick_us[i] = now_us
-        self.history[i].append(v)
-        self.samples[i] = _readonly(np.fromiter(self.history[i], float, len(self.history[i])))
-        self.plan_arrays[i] = tuple(_readonly(np.concatenate(([s0], p))) for s0, p in
-                                    ((x, cmd.plan_x_m), (v, cmd.plan_v_mps), (a, cmd.plan_a_mps2)))
+        samples = np.empty(self.n_samples)
+        samples[:-1] = self.samples[i][1:]
+        samples[-1] = v
+        self.samples[i] = _readonly(samples)
+        plan = np.empty((3, self.horizon + 1))
+        plan[:, 0] = x, v, a
+        plan[0, 1:] = cmd.plan_x_m
+        plan[1, 1:] = cmd.plan_v_mps
+        plan[2, 1:] = cmd.plan_a_mps2
+        self.plan_arrays[i] = tuple(_readonly(row) for row in plan)
         if self.pred_rows is not None:
             self._record_predictions(now_us, k, i)
         rec = self.rec
@@ -340,24 +339,28 @@ class Simulation:
         due = self.beacon_due.pop(now_us, [])
         if not due or not self.sc.gp.enabled:
             return
-        if self._gp_fitter is None:
-            from .gp import fit_gp_batch  # the GP module is only needed when the GP is on
-
-            self._gp_fitter = fit_gp_batch
         g = self.sc.gp
-        m = g.samples
-        times = (np.arange(m, dtype=float) - (m - 1)) * self.ts
+        if self._gp_fitter is None:
+            from .gp import GPFitter  # the GP module is only needed when the GP is on
+
+            m = g.samples
+            self._gp_fitter = GPFitter(
+                (np.arange(m, dtype=float) - (m - 1)) * self.ts, mean=g.mean,
+                learn_signal=g.learn_signal, signal_mps=g.signal_mps,
+                gamma_init_s=g.gamma_init_s, noise_init_mps=g.noise_init_mps,
+                gamma_bounds_s=tuple(g.gamma_bounds_s),
+                noise_bounds_mps=tuple(g.noise_bounds_mps), max_iter=g.max_iter,
+                **({} if g.seed_grid else {"grid_points": None}))
         speeds = np.stack([self.samples[i] for i in due])
-        init = np.array([self.gp_params[i] for i in due], dtype=float)
         n_par = 3 if g.learn_signal else 2
-        fit = self._gp_fitter(times, speeds, init[:, :n_par], mean=g.mean,
-                              learn_signal=g.learn_signal, signal_mps=g.signal_mps,
-                              max_iter=g.max_iter)
+        init = np.array([self.gp_params[i][:n_par] for i in due], dtype=float)
+        fit = self._gp_fitter.fit_batch(speeds, init)
         params = np.asarray(fit.params)
         for row, i in enumerate(due):
             p = params[row]
             self.gp_params[i] = (float(p[0]), float(p[1]),
                                  float(p[2]) if n_par == 3 else g.signal_mps)
+            self.gp_models[i] = fit.model(row)
             self.gp_fitted_at[i] = now_us
         self.gp_fits += len(due)
         self.gp_failures += int(np.sum(~np.asarray(fit.ok)))
@@ -366,7 +369,7 @@ class Simulation:
         now = env.now
         if self.gp_fitted_at[i] != now:
             self._fit_due(now)
-        x, v, a = (float(c) for c in self.plant.state[i])
+        x, v, a = self.plant.state[i].tolist()
         t_plan = self.last_tick_us[i]
         plan = self.plan_arrays[i]
         g = self.gp_params[i]
@@ -375,7 +378,8 @@ class Simulation:
                      speed_samples_mps=self.samples[i], sample_period_s=self.ts,
                      gp_gamma_s=g[0], gp_noise_mps=g[1], gp_signal_mps=g[2],
                      gp_mean=self.sc.gp.mean, plan_t_us=t_plan, plan_x_m=plan[0],
-                     plan_v_mps=plan[1], plan_a_mps2=plan[2], plan_step_s=self.ts)
+                     plan_v_mps=plan[1], plan_a_mps2=plan[2], plan_step_s=self.ts,
+                     gp=self.gp_models[i])
         self.seq[i] += 1
         for link in self.out_links[i]:
             lat = link.transmit()
@@ -388,7 +392,7 @@ class Simulation:
 
     def run(self) -> RunTrace:
         """Run the scenario to its end and return the raw trace."""
-        env = _CountingEnv()
+        env = Environment(initial_time=0)
         t0 = time.perf_counter()
         env.process(self._plant_proc(env))
         for i in range(self.n):
@@ -408,5 +412,5 @@ class Simulation:
             stale=np.array([t.stale for t in self.tables]),
             min_gap_m=self.plant.min_gap_m.copy(), collisions=self.plant.collisions.copy(),
             collision_time_s=self.plant.collision_time_s.copy(), gp_fits=self.gp_fits,
-            gp_failures=self.gp_failures, wall_time_s=wall, events=env.processed,
+            gp_failures=self.gp_failures, wall_time_s=wall, events=_events_scheduled(env),
             predictions=self.pred_rows)

@@ -89,6 +89,8 @@ class Predictor:
         """The GP the packet carries (cached per packet), or ``None`` without one."""
         if not pkt.has_gp:
             return None
+        if pkt.gp is not None:
+            return pkt.gp
         key = (pkt.sender, pkt.seq)
         model = self._models.get(key)
         if model is None:

@@ -7,7 +7,8 @@ sender when later packets are lost), and the sender's MPC plan for the next N st
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +47,10 @@ class Beacon:
         k = 0..N (k = 0 is the sender's state at that tick, k >= 1 its prediction).
     plan_step_s : float
         Step t_s of the plan (the sender's control period).
+    gp : GPModel or None
+        The sender's fitted model, a cache of what a receiver rebuilds from ``speed_samples_mps``
+        and the ``gp_*`` fields (identical numbers; not part of the packet's content, equality
+        or repr). ``None``: the receiver rebuilds it.
     """
 
     sender: int
@@ -66,6 +71,7 @@ class Beacon:
     plan_v_mps: np.ndarray
     plan_a_mps2: np.ndarray
     plan_step_s: float
+    gp: Any = field(default=None, compare=False, repr=False)
 
     @property
     def has_gp(self) -> bool:
