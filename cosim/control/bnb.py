@@ -755,8 +755,8 @@ class BranchAndBound:
         fractional; event deviations are branched once the integers are integral.
     propagate : bool or "all", optional
         Bound propagation on the rows before the root QP (tightens integer and event bounds,
-        may prove infeasibility); ``"all"``: before every node's QP. Default: on with PIQP
-        nodes (fewer nodes), off with DAQP nodes (they are cheaper than the propagation).
+        may prove infeasibility); ``"all"``: before every node's QP. Default: off (with the
+        MLD's presolve it cost more time than it saved, measured with both node solvers).
     piqp_backend : {"dense", "sparse"}
         PIQP's dense solver or its sparse one (on a fixed sparsity pattern).
     """
@@ -775,8 +775,8 @@ class BranchAndBound:
         self.problem = problem
         self.node_solver = node_solver
         self.node_limit = int(node_limit)
-        if propagate is None:  # pays off where node QPs are expensive
-            propagate = node_solver == "piqp"
+        if propagate is None:  # measured: with the tight presolve it costs more than it saves
+            propagate = False
         self._opts = {"node_solver": node_solver, "eps": eps, "feas_tol": feas_tol,
                       "rel_gap": rel_gap, "abs_gap": abs_gap, "branching": branching,
                       "propagate": propagate, "piqp_backend": piqp_backend}
