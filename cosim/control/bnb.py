@@ -350,6 +350,7 @@ class _Search:
             self._phi = ev.phi()
             self._spacing = float(np.min(np.diff(self._grid)))
             self._gi = np.arange(ev.e_index.size)
+            self._mid = 0.5 * (self._grid[1:] + self._grid[:-1])
         self._free_bin = np.empty(0, dtype=np.int64)
         # columns whose bounds propagation may tighten: integers and event deviations
         self._J = np.r_[self._int, ev.e_index if ev is not None else np.empty(0, np.int64)]
@@ -508,8 +509,7 @@ class _Search:
             zr[self._int] = np.round(z[self._int])
         ev = self._ev
         if ev is not None and snap_events:
-            e = z[ev.e_index]
-            j = np.abs(e[:, None] - self._grid[None, :]).argmin(axis=1)
+            j = np.searchsorted(self._mid, z[ev.e_index])  # the nearest grid point
             zr[ev.e_index] = self._grid[j]
             zr[ev.t_index] = self._phi[self._gi, j]
         tol = self.feas_tol
@@ -517,11 +517,9 @@ class _Search:
         # continuous values are within their bounds up to its tolerance: project them
         np.clip(zr, lb, ub, out=zr)
         gz = p.G @ zr
-        with np.errstate(invalid="ignore"):
-            hi_v = np.maximum(gz - self._hu_tol, 0.0)
-            lo_v = np.maximum(self._hl_tol - gz, 0.0)
-        total = float(hi_v.sum() + lo_v.sum())
-        if total > 0.0:
+        viol = np.maximum(gz - self._hu_tol, self._hl_tol - gz)
+        if viol.max(initial=0.0) > 0.0:
+            total = float(np.maximum(viol, 0.0).sum())
             # greedy repair by flipping cost-free binaries (their value is free for a given
             # rest of the point: the modes are read off the trajectory)
             cand = self._free_bin
