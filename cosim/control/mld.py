@@ -639,6 +639,18 @@ class FollowerMLD:
             xs[k - 1, :k] = ts * self.grid[-1]
         self._xp_mean_map = xm
         self._xp_spread_map = xs
+        # the gap d(k) = x_p(k) - x(k) - l_v - m (tau v(k) + d_s + l_v), k = 1..N, likewise
+        dm = np.zeros((N, n_t))
+        dsp = np.zeros((N, Gn))
+        for k in range(1, N + 1):
+            dm[k - 1, th["xp0"]] = 1.0
+            dm[k - 1, self._th_mu[:k]] = ts
+            dm[k - 1, th["one"]] = -(prm.length_m
+                                     + self.n_unheard * (prm.standstill_m + prm.length_m))
+            dsp[k - 1, :k] = ts * self.grid[-1]
+        self._d_mean_map = dm
+        self._d_spread_map = dsp
+        self._d_cm = self.n_unheard * prm.headway_s
 
     # ------------------------------------------------------------------------------------------
     # per tick
@@ -835,6 +847,28 @@ class FollowerMLD:
                 r = self._row_slices[kind]
                 hl[r] = -_INF
                 hu[r] = _INF
+        # -- soft constraints whose rows the bounds already satisfy: rows dropped, slack fixed
+        # to 0 (with no row left its only term is its penalty, so 0 is its optimum)
+        if presolve:
+            rsl, rsh = self._row_slices["speed_lo"], self._row_slices["speed_hi"]
+            red_lo = v_lo[1:] > 0.0
+            red_hi = v_hi[1:] < prm.speed_max_mps
+            hl[rsl[red_lo]] = -_INF
+            hu[rsh[red_hi]] = _INF
+            sv_off = bool(red_lo.all() and red_hi.all())
+            rg = self._row_slices["gap"]
+            if ref_active:
+                d_lo = (self._d_mean_map @ theta - self._d_spread_map @ self._sigma
+                        - x_hi[1:] - self._d_cm * v_hi[1:])
+                red_gap = d_lo > 0.0
+                hl[rg[red_gap]] = -_INF
+                s_off = bool(red_gap.all())
+            else:
+                s_off = True
+        else:
+            sv_off = s_off = False
+        lb[self.i_sv], ub[self.i_sv] = 0.0, (0.0 if sv_off else _INF)
+        lb[self.i_s], ub[self.i_s] = 0.0, (0.0 if s_off else _INF)
         # -- comfort-implied lower input bounds along the prefix of steps that cannot be EB
         never_eb = (ub[self.ide] == 0.0).tolist() if presolve else [False] * N
         prev = u_prev_mps2
@@ -855,6 +889,8 @@ class FollowerMLD:
         qp.G[eb, self.ide] = dk
         qp.G[eb, self.idv] = dk
         hu[eb] = umin + 2.0 * dk - lt[eb]
+        if presolve:  # with either mode fixed to 0 the row reads u(k) <= u_hi(k): implied
+            hu[eb[(ub[self.ide] == 0.0) | (ub[self.idv] == 0.0)]] = _INF
         # -- comfort rows, relaxed by delta_e (big-M from the input bounds)
         u_hi_prev = np.empty(N)
         u_hi_prev[0] = u_prev_mps2
