@@ -680,7 +680,8 @@ class _Reduced:
     with the flat indices that copy the full problem's data into it."""
 
     __slots__ = ("free", "fix", "rows", "brows", "bvar", "erows", "search", "prob",
-                 "p_idx", "pf_idx", "g_idx", "bcoef_idx", "rint", "rev_e")
+                 "p_idx", "pf_idx", "g_idx", "bcoef_idx", "rint", "rev_e", "border", "buniq",
+                 "bstart")
 
     def __init__(self, full: NodeProblem, free: np.ndarray, fix: np.ndarray, rows: np.ndarray,
                  brows: np.ndarray, bvar: np.ndarray, erows: np.ndarray, opts: dict):
@@ -693,6 +694,10 @@ class _Reduced:
         self.pf_idx = (fix[None, :] * n + free[:, None]).ravel(order="F")
         self.g_idx = (free[None, :] * m + rows[:, None]).ravel(order="F")
         self.bcoef_idx = free[bvar] * m + brows
+        # bound rows grouped by their variable (for a grouped max / min per tick)
+        self.border = np.argsort(bvar, kind="stable")
+        sb = bvar[self.border]
+        self.buniq, self.bstart = np.unique(sb, return_index=True)
         pos = -np.ones(n, dtype=np.int64)
         pos[free] = np.arange(nf)
         integer = pos[np.asarray(full.integer, dtype=np.int64)]
@@ -841,7 +846,7 @@ class BranchAndBound:
         G = p.G
         Gfix = G[:, fix]
         off = Gfix @ xf
-        nnz = np.count_nonzero(G[:, free], axis=1)
+        nnz = (G != 0.0) @ (~fixed).astype(np.int64)
         active = np.isfinite(p.hl) | np.isfinite(p.hu)
         nnz[~active] = 0
         const_rows = active & (nnz == 0)
@@ -901,8 +906,11 @@ class BranchAndBound:
             neg = coef < 0.0
             lo2 = np.where(neg, hi, lo)
             hi2 = np.where(neg, lo, hi)
-            np.maximum.at(rlb, red.bvar, np.where(np.isnan(lo2), -_INF, lo2))
-            np.minimum.at(rub, red.bvar, np.where(np.isnan(hi2), _INF, hi2))
+            lo2 = np.where(np.isnan(lo2), -_INF, lo2)[red.border]
+            hi2 = np.where(np.isnan(hi2), _INF, hi2)[red.border]
+            u = red.buniq
+            rlb[u] = np.maximum(rlb[u], np.maximum.reduceat(lo2, red.bstart))
+            rub[u] = np.minimum(rub[u], np.minimum.reduceat(hi2, red.bstart))
             rint = red.rint
             if rint.size:
                 rlb[rint] = np.ceil(rlb[rint] - 1e-9)
