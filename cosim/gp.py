@@ -80,7 +80,7 @@ factor and the weights once (``GPBatchFit.model(b)`` builds it from batched fact
 algebra), so :func:`forecast` (mean, std and position at a handful of query times) costs a few
 vectorised numpy calls; models are immutable, so one object can be shared by every receiver of a
 beacon. ``cosim/bench/gp.py`` measures both against a naive ``scipy.optimize.minimize(method="CG")``
-per vehicle (``docs/_parts/bench_gp.md``).
+per vehicle (``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
@@ -1270,7 +1270,7 @@ class GPFitter:
     else from ``init``. The LOO objective of 5 samples is often bimodal (a narrow optimum at short
     ``gamma`` and minimal noise that interpolates the samples, and a broad one at long ``gamma``
     with the noise explaining the residuals); a purely local CG from the previous fit misses the
-    better one in a few percent of windows (see ``docs/_parts/bench_gp.md``). ``grid_points=None``
+    better one in a few percent of windows (see ``docs/benchmarks.md``). ``grid_points=None``
     gives the paper's plain warm-started CG.
 
     Parameters

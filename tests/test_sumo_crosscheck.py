@@ -2,7 +2,7 @@
 
 The paper's 60 s, 10-vehicle scenario with ideal predecessor communication, run by cosim and by
 SUMO with our leader's trajectory imposed. Tolerances come from the measurement recorded in
-``docs/_parts/crosscheck_sumo.md`` (SUMO 1.28, step 0.1 s):
+``docs/crosscheck_sumo.md`` (SUMO 1.28, step 0.1 s):
 
 * SUMO vs the numpy replica of Plexe's PLOEG + first-order lag (``ploeg_reference``, radar
   information, "folm" plant): measured RMS dv 1.6e-6 m/s (4.2e-6 at a 0.01 s step), max |dv|

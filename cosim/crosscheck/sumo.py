@@ -15,7 +15,7 @@ the scenario's platoon in steady state, drives the leader along *our* leader's s
 PLOEG) and feeds each follower, every step, its predecessor's true speed, acceleration,
 position and controller input, as a Plexe application does with ideal communication.
 :func:`compare` measures the differences; :func:`ploeg_reference` re-implements both sides in
-numpy to explain them; :func:`main` writes ``docs/_parts/crosscheck_sumo.md``.
+numpy to explain them; :func:`main` writes ``docs/crosscheck_sumo.md``.
 
 Settings mapping (cosim -> SUMO/Plexe):
 
@@ -68,7 +68,7 @@ PLEXE_STANDSTILL_M = 2.0
 COLUMNS = ("t_s", "vehicle", "x_m", "v_mps", "a_mps2", "u_mps2", "gap_m")
 """Columns of the tables built here (the first columns of ``RunResult.timeseries``)."""
 
-REPORT_PATH = "docs/_parts/crosscheck_sumo.md"
+REPORT_PATH = "docs/crosscheck_sumo.md"
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
