@@ -602,6 +602,20 @@ class _Search:
 
     def run(self, lb0: np.ndarray, ub0: np.ndarray, node_limit: int) -> BnBResult:
         p = self.problem
+        ints, ev = self._int, self._ev
+        if not (ints.size and (lb0[ints] < ub0[ints]).any()) and not (
+                ev is not None and (lb0[ev.e_index] < ub0[ev.e_index]).any()):
+            # nothing to branch on: one QP (events fixed: their epigraph fixed by the bounds)
+            st, z, n_qp, _ = self._node(lb0, ub0)
+            if st == _OK:
+                if ev is not None:
+                    j = np.searchsorted(self._mid, z[ev.e_index])
+                    z[ev.t_index] = self._phi[self._gi, j]
+                return BnBResult("optimal", z, p.objective(z), 1, n_qp, 0.0, bound=p.objective(z),
+                                 info={"failures": 0, "propagated": 0})
+            status = "infeasible" if st == _INFEASIBLE else "error"
+            return BnBResult(status, None, _INF, 1, n_qp, 0.0,
+                             info={"failures": int(st == _FAILED), "propagated": 0})
         inc_z: np.ndarray | None = None
         inc = _INF
         nodes = qps = failures = propagated = 0
