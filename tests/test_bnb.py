@@ -197,3 +197,18 @@ def test_agrees_with_scip_on_realistic_instances() -> None:
             assert f <= s["primal_bound"] + 1e-6 * max(1.0, abs(f))
             bounded += 1
     assert compared >= 190, (compared, bounded)
+
+
+def test_benchmark_smoke(tmp_path) -> None:
+    """The benchmark runs on a saved instance directory and reports every solver it ran."""
+    from cosim.bench.mpc import report_markdown, run_benchmark
+
+    gen = run_benchmark(count=6, seed=3, solvers=("ours-piqp",), save_dir=tmp_path)
+    assert gen["instances"] == 6 and len(list(tmp_path.glob("*.npz"))) == 6
+    res = run_benchmark(tmp_path, solvers=("ours-piqp", "ours-generic", "enumerate", "nope"))
+    s = res["summary"]
+    assert s["ours-piqp"]["solved"] == 6 and s["ours-generic"]["solved"] == 6
+    assert s["ours-generic"]["max_rel_diff"] < 1e-6
+    assert res["skipped"]["nope"] == "unknown solver"
+    md = report_markdown(res)
+    assert "| ours, B&B + PIQP nodes" in md and "python -m cosim.bench.mpc" in md
