@@ -752,6 +752,12 @@ class FollowerMLD:
             lb[self.ie], ub[self.ie] = self.grid[0], self.grid[-1]
             lb[self.it] = float(self.neg_log_p.min())
             ub[self.it] = float(self.neg_log_p.max())
+            # an event on a step with zero std changes nothing but its probability: the centre
+            # cell (the most probable) is optimal
+            certain = self._sigma == 0.0
+            if certain.any():
+                lb[self.ie[certain]] = ub[self.ie[certain]] = 0.0
+                lb[self.it[certain]] = ub[self.it[certain]] = float(self.neg_log_p[self.M // 2])
         else:
             lb[self.ie] = ub[self.ie] = 0.0
             lb[self.it] = ub[self.it] = float(self.neg_log_p[self.M // 2])
