@@ -102,6 +102,9 @@ class NodeProblem:
     events: EventBlock | None = None
     A: np.ndarray | None = None
     b: np.ndarray | None = None
+    clean_bounds: bool = False
+    """True when integer bounds are integral, event bounds on the grid and the epigraph
+    variables of fixed events fixed (the MLD writes them so): skips their normalisation."""
 
     @property
     def n(self) -> int:
@@ -288,8 +291,8 @@ class _DAQPNodes:
             self._bl[n + m:] = p.b
         self._bu[n:n + m] = np.minimum(p.hu, 1e30)
         self._bl[n:n + m] = np.maximum(p.hl, -1e30)
-        H = np.ascontiguousarray(p.P)
-        f = np.ascontiguousarray(p.c)
+        H = p.P.T if np.isfortran(p.P) else p.P  # symmetric: the transpose is C-ordered
+        f = p.c
         self._bu[:n] = np.minimum(p.ub, 1e30)
         self._bl[:n] = np.maximum(p.lb, -1e30)
         if not self._setup:
@@ -818,6 +821,8 @@ class BranchAndBound:
         p = self.problem
         lb = p.lb.astype(float, copy=True)
         ub = p.ub.astype(float, copy=True)
+        if p.clean_bounds:
+            return lb, ub
         if self._int.size:
             lb[self._int] = np.ceil(lb[self._int] - 1e-9)
             ub[self._int] = np.floor(ub[self._int] + 1e-9)
@@ -850,7 +855,8 @@ class BranchAndBound:
         if init is None:
             return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
         lb, ub = init
-        self._fixed_t(lb, ub)
+        if not p.clean_bounds:
+            self._fixed_t(lb, ub)
         fixed = lb == ub
         free = np.flatnonzero(~fixed)
         fix = np.flatnonzero(fixed)

@@ -613,7 +613,7 @@ class FollowerMLD:
         events = EventBlock(e_index=self.ie.copy(), t_index=self.it.copy(),
                             grid=self.grid.copy(), neg_log_p=self.neg_log_p.copy())
         self.qp = NodeProblem(P=Pm, c=cv, G=Gm, hl=hl, hu=hu, lb=lbv, ub=ubv,
-                              integer=integer, events=events)
+                              integer=integer, events=events, clean_bounds=True)
         self._uv = np.r_[self.iu, self.ie]
         self._nuv = N + Gn
         assert np.array_equal(self._uv, np.arange(self._nuv))
