@@ -468,7 +468,8 @@ SMPCConfig = _kw(SMPCConfig, "controller.smpc.")
 class ControllerConfig(_Section):
     """The followers' controller (the leader always runs its own MPC)."""
 
-    name: str = param("linear", "follower controller", choices=("linear", "smpc"))
+    name: str = param("smpc", "follower controller: the paper's hybrid stochastic MPC, or the "
+                      "linear CACC baseline (Ploeg)", choices=("smpc", "linear"))
     horizon_steps: int = param(7, "MPC horizon N (also the length of the shared plan)",
                                ge=1, le=50)
     linear: LinearConfig = section(LinearConfig, "the linear CACC baseline")
