@@ -1,0 +1,86 @@
+"""Summaries of merged study results: means with confidence intervals and paired differences.
+
+Runs that differ only in one setting and share their trial index see the same random numbers
+(the loss streams are keyed by seed, trial and link, never by the swept setting), so the
+natural comparison of two settings is *paired*: the difference within each trial, then its
+mean and a t confidence interval over the trials. That is much tighter than comparing two
+independent means.
+
+All functions take the long ``metrics.csv`` of ``cosim merge`` (columns ``run_id``, the axis
+columns, ``trial``, ``vehicle``, ``metric``, ``value``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+__all__ = ["metric_table", "summarise", "paired_difference", "t_interval"]
+
+
+def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float, int]:
+    """Mean and two-sided t confidence interval of ``values``: ``(mean, low, high, n)``."""
+    x = np.asarray(values, dtype=float)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n == 0:
+        return (np.nan, np.nan, np.nan, 0)
+    mean = float(x.mean())
+    if n == 1:
+        return (mean, np.nan, np.nan, 1)
+    half = float(stats.t.ppf(0.5 + level / 2, n - 1) * x.std(ddof=1) / np.sqrt(n))
+    return (mean, mean - half, mean + half, n)
+
+
+def metric_table(metrics: pd.DataFrame, metric: str, vehicle: str = "all") -> pd.DataFrame:
+    """One metric as a wide table: one row per run (axis columns, trial, value)."""
+    m = metrics[(metrics.metric == metric) & (metrics.vehicle.astype(str) == str(vehicle))]
+    return m.drop(columns=["metric", "vehicle"]).reset_index(drop=True)
+
+
+def summarise(metrics: pd.DataFrame, by: Sequence[str], metric: str, vehicle: str = "all",
+              level: float = 0.95) -> pd.DataFrame:
+    """Mean, CI and count of ``metric`` for each combination of the ``by`` columns."""
+    t = metric_table(metrics, metric, vehicle)
+    rows = []
+    for key, g in t.groupby(list(by), sort=True):
+        key = key if isinstance(key, tuple) else (key,)
+        mean, lo, hi, n = t_interval(g.value, level)
+        rows.append((*key, mean, lo, hi, n, float((g.value > 0).mean())))
+    return pd.DataFrame(rows, columns=[*by, "mean", "ci_low", "ci_high", "n",
+                                       "share_positive"])
+
+
+def paired_difference(metrics: pd.DataFrame, axis: str, a, b, metric: str,
+                      vehicle: str = "all", by: Sequence[str] = (), level: float = 0.95
+                      ) -> pd.DataFrame:
+    """Paired difference ``metric(axis = b) - metric(axis = a)`` within each trial.
+
+    Runs are paired on every other axis column and the trial. Returns, for each combination
+    of ``by``: the mean difference with its t confidence interval, the number of pairs, the
+    means of both sides and the relative change of the means ``(mean_b - mean_a) / mean_a``.
+    """
+    t = metric_table(metrics, metric, vehicle)
+    if axis not in t.columns:
+        raise KeyError(f"no axis column {axis!r}; columns: {', '.join(t.columns)}")
+    keys = [c for c in t.columns if c not in ("run_id", "value", axis)]
+    left = t[t[axis] == a].set_index(keys)["value"]
+    right = t[t[axis] == b].set_index(keys)["value"]
+    both = pd.concat({"a": left, "b": right}, axis=1, join="inner").reset_index()
+    if both.empty:
+        raise ValueError(f"no pairs for {axis} = {a!r} vs {b!r}")
+    both["diff"] = both["b"] - both["a"]
+    groups = both.groupby(list(by), sort=True) if by else [((), both)]
+    rows = []
+    for key, g in groups:
+        key = key if isinstance(key, tuple) else (key,)
+        mean, lo, hi, n = t_interval(g["diff"], level)
+        ma, mb = float(g["a"].mean()), float(g["b"].mean())
+        rel = (mb - ma) / ma if ma else np.nan
+        rows.append((*key, mean, lo, hi, n, ma, mb, rel))
+    return pd.DataFrame(rows, columns=[*by, "mean_diff", "ci_low", "ci_high", "pairs",
+                                       f"mean_{axis}={a}", f"mean_{axis}={b}",
+                                       "relative_change"])
