@@ -55,18 +55,20 @@ def summarise(metrics: pd.DataFrame, by: Sequence[str], metric: str, vehicle: st
 
 
 def paired_difference(metrics: pd.DataFrame, axis: str, a, b, metric: str,
-                      vehicle: str = "all", by: Sequence[str] = (), level: float = 0.95
-                      ) -> pd.DataFrame:
+                      vehicle: str = "all", by: Sequence[str] = (), level: float = 0.95,
+                      zipped: Sequence[str] = ()) -> pd.DataFrame:
     """Paired difference ``metric(axis = b) - metric(axis = a)`` within each trial.
 
-    Runs are paired on every other axis column and the trial. Returns, for each combination
+    Runs are paired on every other axis column and the trial, except the ``zipped`` columns
+    (axes that vary together with ``axis`` in a ``[[zip]]`` group). Returns, for each combination
     of ``by``: the mean difference with its t confidence interval, the number of pairs, the
     means of both sides and the relative change of the means ``(mean_b - mean_a) / mean_a``.
     """
     t = metric_table(metrics, metric, vehicle)
     if axis not in t.columns:
         raise KeyError(f"no axis column {axis!r}; columns: {', '.join(t.columns)}")
-    keys = [c for c in t.columns if c not in ("run_id", "value", axis)]
+    keys = [c for c in t.columns if c not in ("run_id", "value", axis, *zipped)]
+    t = t.drop(columns=list(zipped))
     left = t[t[axis] == a].set_index(keys)["value"]
     right = t[t[axis] == b].set_index(keys)["value"]
     both = pd.concat({"a": left, "b": right}, axis=1, join="inner").reset_index()

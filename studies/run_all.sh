@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Run every study (resumable), merge the tables the figures need, and build the report.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+JOBS="${JOBS:-2}"
+for s in paper_fig4_ideal paper_fig3_prediction paper_fig5_per05 paper_fig7_eb gp_mean \
+         controllers bursty topology_zoo latency weights; do
+  cosim sweep "studies/$s/study.toml" --out "out/$s" --jobs "$JOBS"
+done
+cosim merge out/paper_fig4_ideal --timeseries
+cosim merge out/paper_fig5_per05 --timeseries
+cosim merge out/paper_fig3_prediction --table predictions
+python studies/report.py
