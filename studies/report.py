@@ -43,11 +43,17 @@ def _diff(row, digits: int = 2) -> str:
            f"{_fmt(row['ci_high'], digits)}]"
 
 
+def _cell(v) -> str:
+    if isinstance(v, float) and np.isfinite(v) and v.is_integer():
+        return str(int(v))
+    return "-" if isinstance(v, float) and not np.isfinite(v) else str(v)
+
+
 def _table(df: pd.DataFrame) -> list[str]:
     cols = list(df.columns)
     out = ["| " + " | ".join(map(str, cols)) + " |", "|" + "---|" * len(cols)]
-    for _, r in df.iterrows():
-        out.append("| " + " | ".join(str(r[c]) for c in cols) + " |")
+    for row in df.itertuples(index=False):
+        out.append("| " + " | ".join(_cell(v) for v in row) + " |")
     return out + [""]
 
 
