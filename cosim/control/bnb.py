@@ -201,28 +201,43 @@ class _PIQPNodes:
                               indptr.astype(np.int32)), shape=mask.shape)
         return mat, flat
 
+    @staticmethod
+    def _outside(mask: np.ndarray, upper: bool = False) -> np.ndarray:
+        """Fortran-order flat indices of the entries outside ``mask`` (upper triangle only)."""
+        out = ~mask
+        if upper:
+            out &= np.triu(np.ones(mask.shape, dtype=bool))
+        return np.flatnonzero(out.ravel(order="F"))
+
     def _sparse_refresh(self) -> None:
         p = self.prob
-        pm = np.triu(p.P) != 0.0
-        np.fill_diagonal(pm, True)
-        gm = p.G != 0.0
-        am = (p.A != 0.0) if p.A is not None else None
-        grow = (not self._setup or np.any(pm & ~self._pmask) or np.any(gm & ~self._gmask)
-                or (am is not None and np.any(am & ~self._amask)))
+        Pf = p.P.ravel(order="F")
+        Gf = p.G.ravel(order="F")
+        Af = np.asfortranarray(p.A).ravel(order="F") if p.A is not None else None
+        # a new setup only when a nonzero appears outside the pattern set up so far
+        grow = (not self._setup or Pf[self._p_out].any() or Gf[self._g_out].any()
+                or (Af is not None and Af[self._a_out].any()))
         if grow:
+            pm = np.triu(p.P) != 0.0
+            np.fill_diagonal(pm, True)
+            gm = p.G != 0.0
+            am = (p.A != 0.0) if p.A is not None else None
             self._pmask = pm if self._pmask is None else (pm | self._pmask)
             self._gmask = gm if self._gmask is None else (gm | self._gmask)
+            self._p_out = self._outside(self._pmask, upper=True)
+            self._g_out = self._outside(self._gmask)
             if am is not None:
                 self._amask = am if self._amask is None else (am | self._amask)
+                self._a_out = self._outside(self._amask)
             self._Pm, self._pf = self._csc(self._pmask)
             self._Gm, self._gf = self._csc(self._gmask)
             if am is not None:
                 self._Am, self._af = self._csc(self._amask)
-        np.take(p.P.ravel(order="F"), self._pf, out=self._Pm.data)
-        np.take(p.G.ravel(order="F"), self._gf, out=self._Gm.data)
+        Pf.take(self._pf, out=self._Pm.data)
+        Gf.take(self._gf, out=self._Gm.data)
         A = None
-        if am is not None:
-            np.take(np.asfortranarray(p.A).ravel(order="F"), self._af, out=self._Am.data)
+        if Af is not None:
+            Af.take(self._af, out=self._Am.data)
             A = self._Am
         if grow:
             lbf = np.where(np.isfinite(p.lb), p.lb, -1e30)
@@ -366,7 +381,7 @@ class _Search:
         ints = self._int
         if ints.size:
             binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
-            nocost = (p.c[ints] == 0.0) & ~np.any(p.P[:, ints] != 0.0, axis=0)
+            nocost = (p.c[ints] == 0.0) & ~(p.P[:, ints] != 0.0).any(axis=0)
             self._free_bin = ints[binary & nocost]
         tol = self.feas_tol
         with np.errstate(invalid="ignore"):
@@ -509,16 +524,16 @@ class _Search:
         p = self.problem
         zr = z.copy()
         if self._int.size:
-            zr[self._int] = np.round(z[self._int])
+            zr[self._int] = z[self._int].round()
         ev = self._ev
         if ev is not None and snap_events:
-            j = np.searchsorted(self._mid, z[ev.e_index])  # the nearest grid point
+            j = self._mid.searchsorted(z[ev.e_index])  # the nearest grid point
             zr[ev.e_index] = self._grid[j]
             zr[ev.t_index] = self._phi[self._gi, j]
         tol = self.feas_tol
         # integers and events are rounded onto bounds that are integral / on the grid; the QP's
         # continuous values are within their bounds up to its tolerance: project them
-        np.clip(zr, lb, ub, out=zr)
+        np.minimum(np.maximum(zr, lb, out=zr), ub, out=zr)
         gz = p.G @ zr
         viol = np.maximum(gz - self._hu_tol, self._hl_tol - gz)
         if viol.max(initial=0.0) > 0.0:
@@ -698,7 +713,7 @@ class _Reduced:
 
     __slots__ = ("free", "fix", "rows", "brows", "bvar", "erows", "search", "prob",
                  "p_idx", "pf_idx", "g_idx", "bcoef_idx", "rint", "rev_e", "border", "buniq",
-                 "bstart")
+                 "bstart", "p_out", "g_out")
 
     def __init__(self, full: NodeProblem, free: np.ndarray, fix: np.ndarray, rows: np.ndarray,
                  brows: np.ndarray, bvar: np.ndarray, erows: np.ndarray, opts: dict):
@@ -740,6 +755,10 @@ class _Reduced:
                                 hl=np.zeros(rows.size), hu=np.zeros(rows.size),
                                 lb=np.zeros(nf), ub=np.zeros(nf), integer=integer,
                                 events=events, A=A, b=b)
+        # flat views of the reduced P and G (Fortran order) that the per-tick copies fill
+        self.p_out = self.prob.P.ravel(order="F")
+        self.g_out = self.prob.G.ravel(order="F")
+        assert np.shares_memory(self.p_out, self.prob.P) or self.p_out.size == 0
         self.search = _Search(self.prob, **opts)
 
 
@@ -858,23 +877,24 @@ class BranchAndBound:
         if not p.clean_bounds:
             self._fixed_t(lb, ub)
         fixed = lb == ub
-        free = np.flatnonzero(~fixed)
-        fix = np.flatnonzero(fixed)
+        notfixed = ~fixed
+        free = notfixed.nonzero()[0]
+        fix = fixed.nonzero()[0]
         xf = lb[fix]
         tol = self.feas_tol
         # rows: constant (checked, dropped), single-variable (bounds) or kept
         G = p.G
         Gfix = G[:, fix]
         off = Gfix @ xf
-        nnz = (G != 0.0) @ (~fixed).astype(np.int64)
+        nnz = (G != 0.0)[:, free].sum(axis=1)
         active = np.isfinite(p.hl) | np.isfinite(p.hu)
         nnz[~active] = 0
         const_rows = active & (nnz == 0)
         if const_rows.any():
             o = off[const_rows]
+            hu_c, hl_c = p.hu[const_rows], p.hl[const_rows]
             with np.errstate(invalid="ignore"):
-                bad = (o > p.hu[const_rows] + tol * (1 + np.abs(p.hu[const_rows]))) | \
-                      (o < p.hl[const_rows] - tol * (1 + np.abs(p.hl[const_rows])))
+                bad = (o > hu_c + tol * (1 + np.abs(hu_c))) | (o < hl_c - tol * (1 + np.abs(hl_c)))
             if bad.any():
                 return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
         np.minimum(nnz, 2, out=nnz)
@@ -904,11 +924,12 @@ class BranchAndBound:
         rows, brows = red.rows, red.brows
         # fill the reduced problem (flat Fortran-order copies)
         Pf = p.P.ravel(order="F")
-        np.take(Pf, red.p_idx, out=rp.P.ravel(order="F"))
-        np.take(p.c, free, out=rp.c)
+        Pf.take(red.p_idx, out=red.p_out)
+        p.c.take(free, out=rp.c)
         if fix.size:
-            rp.c += np.take(Pf, red.pf_idx).reshape(free.size, fix.size, order="F") @ xf
-        np.take(G.ravel(order="F"), red.g_idx, out=rp.G.ravel(order="F"))
+            rp.c += Pf.take(red.pf_idx).reshape(free.size, fix.size, order="F") @ xf
+        Gf = G.ravel(order="F")
+        Gf.take(red.g_idx, out=red.g_out)
         offr = off[rows]
         np.subtract(p.hl[rows], offr, out=rp.hl)
         np.subtract(p.hu[rows], offr, out=rp.hu)
@@ -918,7 +939,7 @@ class BranchAndBound:
         rlb = lb[free]
         rub = ub[free]
         if brows.size:
-            coef = np.take(G.ravel(order="F"), red.bcoef_idx)
+            coef = Gf.take(red.bcoef_idx)
             offb = off[brows]
             with np.errstate(invalid="ignore"):
                 lo = (p.hl[brows] - offb) / coef
@@ -926,11 +947,11 @@ class BranchAndBound:
             neg = coef < 0.0
             lo2 = np.where(neg, hi, lo)
             hi2 = np.where(neg, lo, hi)
-            lo2 = np.where(np.isnan(lo2), -_INF, lo2)[red.border]
-            hi2 = np.where(np.isnan(hi2), _INF, hi2)[red.border]
+            lo2[np.isnan(lo2)] = -_INF
+            hi2[np.isnan(hi2)] = _INF
             u = red.buniq
-            rlb[u] = np.maximum(rlb[u], np.maximum.reduceat(lo2, red.bstart))
-            rub[u] = np.minimum(rub[u], np.minimum.reduceat(hi2, red.bstart))
+            rlb[u] = np.maximum(rlb[u], np.maximum.reduceat(lo2[red.border], red.bstart))
+            rub[u] = np.minimum(rub[u], np.minimum.reduceat(hi2[red.border], red.bstart))
             rint = red.rint
             if rint.size:
                 rlb[rint] = np.ceil(rlb[rint] - 1e-9)
@@ -938,7 +959,7 @@ class BranchAndBound:
             if red.rev_e is not None:
                 if not self._snap(rlb, rub, red.rev_e):
                     return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
-            if np.any(rlb > rub + tol * (1 + np.abs(rub))):
+            if (rlb > rub + tol * (1 + np.abs(rub))).any():
                 return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
             np.minimum(rlb, rub, out=rlb)
         rp.lb[:] = rlb

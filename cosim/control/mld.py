@@ -651,10 +651,62 @@ class FollowerMLD:
         self._d_mean_map = dm
         self._d_spread_map = dsp
         self._d_cm = self.n_unheard * prm.headway_s
+        self._prepare_hot_path()
 
     # ------------------------------------------------------------------------------------------
     # per tick
     # ------------------------------------------------------------------------------------------
+
+    def _prepare_hot_path(self) -> None:
+        """Index helpers of :meth:`update` (slices and flat indices instead of fancy indexing)."""
+        N, Gn, nc = self.N, self.G, self.n_core
+        m_all = self.qp.G.shape[0]
+        self._s_u = slice(0, N)
+        self._s_e = slice(N, N + Gn)
+        self._s_t = slice(nc, nc + Gn)
+        self._s_de = slice(int(self.ide[0]), int(self.ide[-1]) + 1)
+        self._s_dv = slice(int(self.idv[0]), int(self.idv[-1]) + 1)
+        self._s_mu = slice(int(self._th_mu[0]), int(self._th_mu[-1]) + 1)
+        self._nb_slots = tuple((i, i0, slice(int(iv[0]), int(iv[-1]) + 1))
+                               for i, (i0, iv) in self._th_nb.items())
+        assert all(np.array_equal(np.arange(s.start, s.stop), a) for s, a in (
+            (self._s_de, self.ide), (self._s_dv, self.idv), (self._s_mu, self._th_mu)))
+
+        def rows(kind: str) -> slice | np.ndarray:
+            r = self._row_slices[kind]
+            if r.size == 0:
+                return slice(0, 0)
+            step = int(r[1] - r[0]) if r.size > 1 else 1
+            if step > 0 and np.array_equal(r, np.arange(r[0], r[-1] + 1, step)):
+                return slice(int(r[0]), int(r[-1]) + 1, step)
+            return r  # pragma: no cover - every block is an arithmetic progression
+
+        self._r = {kind: rows(kind) for kind in self._row_slices}
+
+        def flat(kind: str, cols: np.ndarray) -> np.ndarray:
+            """Fortran-order flat indices of the pairs (row k of block ``kind``, cols[k])."""
+            return cols * m_all + self._row_slices[kind]
+
+        self._f_vhi = flat("mode_v_hi", self.idv[1:])
+        self._f_vlo = flat("mode_v_lo", self.idv[1:])
+        self._f_elo = flat("mode_e_lo", self.ide[1:]) if self.ref is not None else None
+        self._f_ehi = flat("mode_e_hi", self.ide[1:]) if self.ref is not None else None
+        self._f_eb_e = flat("eb", self.ide)
+        self._f_eb_v = flat("eb", self.idv)
+        self._f_chi = flat("comfort_hi", self.ide)
+        self._f_clo = flat("comfort_lo", self.ide)
+        self._Gflat = self.qp.G.ravel(order="F")
+        assert np.shares_memory(self._Gflat, self.qp.G)
+        self._vthr = self.params.moving_speed_mps
+        prm = self.params
+        tf = prm.step_s * prm.driveline_bandwidth_per_s
+        self._iv_const = (N, prm.step_s, tf, 1.0 - tf, prm.accel_min_mps2, prm.accel_max_mps2)
+        self._nlp_min = float(self.neg_log_p.min())
+        self._nlp_max = float(self.neg_log_p.max())
+        self._nlp_mid = float(self.neg_log_p[self.M // 2])
+        # the u/e blocks of P and G depend on the tick only through the events' scale: with
+        # the events off they are the same every tick (rewritten only when they change)
+        self._static_ue = False
 
     def update(self, v_mps: float, a_mps2: float, u_prev_mps2: float, x_m: float,
                beliefs: dict[int, Belief] | None, *, presolve: bool = True) -> TickData:
@@ -681,31 +733,38 @@ class FollowerMLD:
         -------
         TickData
         """
+        # Hot path (once per follower and tick): slices and flat indices instead of fancy
+        # indexing, Python floats for the length-N recursions, the static u/e blocks of P and
+        # G written only when they change. Every value written is computed exactly as in the
+        # plain formulation (same operations, same order).
         prm = self.params
         N, Gn = self.N, self.G
         ts = prm.step_s
         beliefs = beliefs or {}
         theta = self._theta
-        theta[1], theta[2], theta[3] = v_mps, a_mps2, u_prev_mps2
+        theta[1] = v_mps
+        theta[2] = a_mps2
+        theta[3] = u_prev_mps2
         ref_b = beliefs.get(self.ref) if self.ref is not None else None
         ref_active = ref_b is not None and ref_b.source != "none"
+        sigma = self._sigma
         if ref_active:
             theta[4] = ref_b.x_m[0] - x_m
-            theta[self._th_mu] = ref_b.v_mps[: N + 1]
+            theta[self._s_mu] = ref_b.v_mps[: N + 1]
             sig = np.asarray(ref_b.v_std_mps[:Gn], dtype=float)
-            events_active = bool(np.any(sig > 0.0))
+            events_active = bool((sig > 0.0).any())
         else:
             theta[4] = 0.0
-            theta[self._th_mu] = v_mps
-            sig = np.zeros(Gn)
+            theta[self._s_mu] = v_mps
             events_active = False
-        self._sigma[:] = sig if events_active else 0.0
+        if events_active:
+            sigma[:] = sig
+        else:
+            sigma[:] = 0.0
         active = [ref_active]
-        for i in self.others:
+        for i, i0, iv in self._nb_slots:
             b = beliefs.get(i)
-            i0, iv = self._th_nb[i]
-            ok = b is not None and b.source != "none"
-            active.append(ok)
+            active.append(b is not None and b.source != "none")
             if b is not None:
                 theta[i0] = b.x_m[0] - x_m
                 theta[iv] = b.v_mps[: N + 1]
@@ -723,70 +782,82 @@ class FollowerMLD:
             self._w = w
             self._P_unit = 2.0 * (self._R.T * w) @ self._R
             self._active_key = key
+            self._static_ue = False
 
         qp = self.qp
+        Gf = self._Gflat
         scale = self._scale
-        scale[N:] = self._sigma
-        uv = self._uv
+        scale[N:] = sigma
+        nuv = self._nuv  # u and e are the first N + G variables
         # cost
         r0 = self._Rt @ theta
         self._r0 = r0
-        Pc = self._P_unit * np.outer(scale, scale)
-        nuv = self._nuv  # u and e are the first N + G variables
-        qp.P[:nuv, :nuv] = Pc
+        if events_active or not self._static_ue:
+            qp.P[:nuv, :nuv] = self._P_unit * np.outer(scale, scale)
         qp.c[:nuv] = scale * (2.0 * (self._R.T @ (self._w * r0)))
         self._const = float(self._w @ (r0 * r0))
         # constraint rows
         lt = self._Lt @ theta
         self._lt = lt
-        Ls = self._L * scale
         m = self.m_core
-        qp.G[:m, :nuv] = Ls
+        if events_active or not self._static_ue or not self._monotone:
+            Ls = self._L * scale
+            qp.G[:m, :nuv] = Ls
+        self._static_ue = not events_active
         hl = self._lo - lt
         hu = self._hi - lt
+        R = self._r
 
         # bounds and presolve
         lb, ub = qp.lb, qp.ub
         umin, umax = prm.input_min_mps2, prm.input_max_mps2
+        s_e, s_t = self._s_e, self._s_t
         if events_active:
-            lb[self.ie], ub[self.ie] = self.grid[0], self.grid[-1]
-            lb[self.it] = float(self.neg_log_p.min())
-            ub[self.it] = float(self.neg_log_p.max())
+            lb[s_e] = self.grid[0]
+            ub[s_e] = self.grid[-1]
+            lb[s_t] = self._nlp_min
+            ub[s_t] = self._nlp_max
             # an event on a step with zero std changes nothing but its probability: the centre
             # cell (the most probable) is optimal
-            certain = self._sigma == 0.0
+            certain = sigma == 0.0
             if certain.any():
                 lb[self.ie[certain]] = ub[self.ie[certain]] = 0.0
-                lb[self.it[certain]] = ub[self.it[certain]] = float(self.neg_log_p[self.M // 2])
+                lb[self.it[certain]] = ub[self.it[certain]] = self._nlp_mid
         else:
-            lb[self.ie] = ub[self.ie] = 0.0
-            lb[self.it] = ub[self.it] = float(self.neg_log_p[self.M // 2])
-        vthr = prm.moving_speed_mps
+            lb[s_e] = 0.0
+            ub[s_e] = 0.0
+            lb[s_t] = self._nlp_mid
+            ub[s_t] = self._nlp_mid
+        vthr = self._vthr
         dv0 = 1 if v_mps > vthr else 0
-        rh, rl = self._row_slices["mode_v_hi"], self._row_slices["mode_v_lo"]
-        Lv = Ls[rh]
+        s_u, s_de, s_dv = self._s_u, self._s_de, self._s_dv
         # -- moving guard: speed bounds over the input box, then the comfort-implied bounds
         # on u (valid on the feasible set), then again with the tighter inputs
-        u_lo = np.full(N, umin)
-        u_hi = np.full(N, umax)
-        moving = np.zeros(N, dtype=bool)
+        u_lo = [umin] * N
+        u_hi = [umax] * N
+        iv_in = iv_out = None
         for _ in range(2):
-            lb[self.iu], ub[self.iu] = u_lo, u_hi
-            _, _, v_lo, v_hi = self._intervals(v_mps, a_mps2, u_lo, u_hi)
-            vl, vh = v_lo[1:N], v_hi[1:N]
-            if not self._monotone:
-                aff_lo, aff_hi = _affine_bounds(Lv, lt[rh], lb[uv], ub[uv])
-                vl = np.maximum(vl, aff_lo)
-                vh = np.minimum(vh, aff_hi)
-            moving[0] = dv0 == 1
-            moving[1:] = vl > vthr
-            # while moving, EB means u = u_min, so the upper comfort bound is never relaxed:
-            # u(k) <= u(k-1) + t_s u_max along every prefix of moving steps
-            prev = u_prev_mps2
-            uh = [umax] * N
+            iv_in = u_hi
+            iv_out = self._interval_lists(v_mps, a_mps2, u_lo, u_hi)
+            v_lo, v_hi = iv_out[2], iv_out[3]
+            if self._monotone:
+                vl = np.array(v_lo[1:N])
+                vh = np.array(v_hi[1:N])
+            else:
+                lb[s_u] = u_lo
+                ub[s_u] = u_hi
+                rh = R["mode_v_hi"]
+                aff_lo, aff_hi = _affine_bounds(Ls[rh], lt[rh], lb[:nuv], ub[:nuv])
+                vl = np.maximum(v_lo[1:N], aff_lo)
+                vh = np.minimum(v_hi[1:N], aff_hi)
             if not presolve:
                 break
-            for k, mv in enumerate(moving.tolist()):
+            # while moving, EB means u = u_min, so the upper comfort bound is never relaxed:
+            # u(k) <= u(k-1) + t_s u_max along every prefix of moving steps
+            moving = [dv0 == 1] + (vl > vthr).tolist()
+            prev = u_prev_mps2
+            uh = [umax] * N
+            for k, mv in enumerate(moving):
                 if mv:
                     prev = prev + ts * umax
                     if prev > umax:
@@ -794,89 +865,93 @@ class FollowerMLD:
                     uh[k] = prev
                 else:
                     prev = umax
-            u_hi[:] = uh
-        lb[self.iu], ub[self.iu] = u_lo, u_hi
-        box_lo = lb[uv]
-        box_hi = ub[uv]
-        x_lo, x_hi, v_lo, v_hi = self._intervals(v_mps, a_mps2, u_lo, u_hi)
+            u_hi = uh
+        if u_hi != iv_in:
+            iv_out = self._interval_lists(v_mps, a_mps2, u_lo, u_hi)
+        ub[s_u] = u_hi
+        x_lo, x_hi, v_lo, v_hi = (np.array(a) for a in iv_out)
         Mh = np.maximum(vh - vthr, 0.0)
         ml = np.minimum(vl - vthr, 0.0)
-        qp.G[rh, self.idv[1:]] = -Mh
-        qp.G[rl, self.idv[1:]] = ml
+        Gf[self._f_vhi] = -Mh
+        Gf[self._f_vlo] = ml
+        rh, rl = R["mode_v_hi"], R["mode_v_lo"]
         hl[rl] = ml + vthr - lt[rl]
         hu[rh] = vthr - lt[rh]
-        lb[self.idv[0]] = ub[self.idv[0]] = dv0
-        one, zero = vl > vthr, vh < vthr
-        if not presolve:
-            one[:] = zero[:] = False
-        lb[self.idv[1:]] = one
-        ub[self.idv[1:]] = ~zero
-        fixed = one | zero  # the mode rows are then implied by the bounds that fixed the mode
-        hu[rh[fixed]] = _INF
-        hl[rl[fixed]] = -_INF
+        lb[s_dv.start] = ub[s_dv.start] = dv0
+        if presolve:
+            one, zero = vl > vthr, vh < vthr
+            lb[s_dv.start + 1: s_dv.stop] = one
+            ub[s_dv.start + 1: s_dv.stop] = ~zero
+            fixed = one | zero  # the mode rows are then implied by the bounds that fixed the mode
+            hu[self._row_slices["mode_v_hi"][fixed]] = _INF
+            hl[self._row_slices["mode_v_lo"][fixed]] = -_INF
+        else:
+            lb[s_dv.start + 1: s_dv.stop] = 0.0
+            ub[s_dv.start + 1: s_dv.stop] = 1.0
         # -- emergency-braking mode
         if ref_active:
-            g0 = self._g0(theta)
-            de0 = 1 if g0 <= 0.0 else 0
-            rlo, rhi = self._row_slices["mode_e_lo"], self._row_slices["mode_e_hi"]
+            de0 = 1 if self._g0(theta) <= 0.0 else 0
+            rlo, rhi = R["mode_e_lo"], R["mode_e_hi"]
             # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
             cm = self._g_cm
             xp_mean = self._xp_mean_map @ theta
-            xp_spread = self._xp_spread_map @ self._sigma
+            xp_spread = self._xp_spread_map @ sigma
             ego_lo = x_lo[1:N] + cm * v_lo[1:N]
             ego_hi = x_hi[1:N] + cm * v_hi[1:N]
             ghi = xp_mean + xp_spread - ego_lo
             glo = xp_mean - xp_spread - ego_hi
             if not self._monotone:
-                Lg = Ls[rlo]
-                aglo, aghi = _affine_bounds(Lg, lt[rlo], box_lo, box_hi)
+                aglo, aghi = _affine_bounds(Ls[rlo], lt[rlo], lb[:nuv], ub[:nuv])
                 ghi = np.minimum(ghi, aghi)
                 glo = np.maximum(glo, aglo)
             Mh = np.maximum(ghi, 0.0)
             ml = np.minimum(glo, 0.0)
-            qp.G[rlo, self.ide[1:]] = -ml
-            qp.G[rhi, self.ide[1:]] = Mh
+            Gf[self._f_elo] = -ml
+            Gf[self._f_ehi] = Mh
             hu[rhi] = Mh - lt[rhi]
-            lb[self.ide[0]] = ub[self.ide[0]] = de0
-            one, zero = ghi < 0.0, glo > 0.0
-            if not presolve:
-                one[:] = zero[:] = False
-            lb[self.ide[1:]] = one
-            ub[self.ide[1:]] = ~zero
-            fixed = one | zero  # implied by the bounds that fixed the mode
-            hl[rlo[fixed]] = -_INF
-            hu[rhi[fixed]] = _INF
+            lb[s_de.start] = ub[s_de.start] = de0
+            if presolve:
+                one, zero = ghi < 0.0, glo > 0.0
+                lb[s_de.start + 1: s_de.stop] = one
+                ub[s_de.start + 1: s_de.stop] = ~zero
+                fixed = one | zero  # implied by the bounds that fixed the mode
+                hl[self._row_slices["mode_e_lo"][fixed]] = -_INF
+                hu[self._row_slices["mode_e_hi"][fixed]] = _INF
+            else:
+                lb[s_de.start + 1: s_de.stop] = 0.0
+                ub[s_de.start + 1: s_de.stop] = 1.0
         else:
             de0 = 0
-            lb[self.ide] = ub[self.ide] = 0.0
+            lb[s_de] = 0.0
+            ub[s_de] = 0.0
             for kind in ("gap", "mode_e_lo", "mode_e_hi"):
-                r = self._row_slices[kind]
+                r = R[kind]
                 hl[r] = -_INF
                 hu[r] = _INF
         # -- soft constraints whose rows the bounds already satisfy: rows dropped, slack fixed
         # to 0 (with no row left its only term is its penalty, so 0 is its optimum)
         if presolve:
-            rsl, rsh = self._row_slices["speed_lo"], self._row_slices["speed_hi"]
             red_lo = v_lo[1:] > 0.0
             red_hi = v_hi[1:] < prm.speed_max_mps
-            hl[rsl[red_lo]] = -_INF
-            hu[rsh[red_hi]] = _INF
+            hl[self._row_slices["speed_lo"][red_lo]] = -_INF
+            hu[self._row_slices["speed_hi"][red_hi]] = _INF
             sv_off = bool(red_lo.all() and red_hi.all())
-            rg = self._row_slices["gap"]
             if ref_active:
-                d_lo = (self._d_mean_map @ theta - self._d_spread_map @ self._sigma
+                d_lo = (self._d_mean_map @ theta - self._d_spread_map @ sigma
                         - x_hi[1:] - self._d_cm * v_hi[1:])
                 red_gap = d_lo > 0.0
-                hl[rg[red_gap]] = -_INF
+                hl[self._row_slices["gap"][red_gap]] = -_INF
                 s_off = bool(red_gap.all())
             else:
                 s_off = True
         else:
             sv_off = s_off = False
-        lb[self.i_sv], ub[self.i_sv] = 0.0, (0.0 if sv_off else _INF)
-        lb[self.i_s], ub[self.i_s] = 0.0, (0.0 if s_off else _INF)
+        lb[self.i_sv] = 0.0
+        ub[self.i_sv] = 0.0 if sv_off else _INF
+        lb[self.i_s] = 0.0
+        ub[self.i_s] = 0.0 if s_off else _INF
         # -- comfort-implied lower input bounds along the prefix of steps that cannot be EB
-        never_eb = (ub[self.ide] == 0.0).tolist() if presolve else [False] * N
+        never_eb = (ub[s_de] == 0.0).tolist() if presolve else [False] * N
         prev = u_prev_mps2
         ul = [umin] * N
         for k in range(N):
@@ -887,30 +962,30 @@ class FollowerMLD:
                 ul[k] = prev
             else:
                 prev = umin
-        u_lo[:] = ul
-        lb[self.iu] = u_lo
+        lb[s_u] = ul
         # -- emergency braking forces u = u_min: u(k) <= u_min + D_k (2 - delta_e - delta_v)
-        dk = u_hi - umin
-        eb = self._row_slices["eb"]
-        qp.G[eb, self.ide] = dk
-        qp.G[eb, self.idv] = dk
+        u_hi_a = ub[s_u]
+        dk = u_hi_a - umin
+        Gf[self._f_eb_e] = dk
+        Gf[self._f_eb_v] = dk
+        eb = R["eb"]
         hu[eb] = umin + 2.0 * dk - lt[eb]
         if presolve:  # with either mode fixed to 0 the row reads u(k) <= u_hi(k): implied
-            hu[eb[(ub[self.ide] == 0.0) | (ub[self.idv] == 0.0)]] = _INF
+            hu[self._row_slices["eb"][(ub[s_de] == 0.0) | (ub[s_dv] == 0.0)]] = _INF
         # -- comfort rows, relaxed by delta_e (big-M from the input bounds)
         u_hi_prev = np.empty(N)
         u_hi_prev[0] = u_prev_mps2
-        u_hi_prev[1:] = u_hi[:-1]
+        u_hi_prev[1:] = u_hi_a[:-1]
         u_lo_prev = np.empty(N)
         u_lo_prev[0] = u_prev_mps2
-        u_lo_prev[1:] = u_lo[:-1]
+        u_lo_prev[1:] = ul[:-1]
         mdn = np.maximum(0.0, ts * umin - (umin - u_hi_prev))
-        mup = np.maximum(0.0, u_hi - u_lo_prev - ts * umax)
+        mup = np.maximum(0.0, u_hi_a - u_lo_prev - ts * umax)
         # while moving, EB mode means u = u_min: the upper comfort bound then holds by itself,
         # so it needs no relaxation (exact, and a much tighter relaxation)
-        mup[lb[self.idv] == 1.0] = 0.0
-        qp.G[self._row_slices["comfort_hi"], self.ide] = -mup
-        qp.G[self._row_slices["comfort_lo"], self.ide] = mdn
+        mup[lb[s_dv] == 1.0] = 0.0
+        Gf[self._f_chi] = -mup
+        Gf[self._f_clo] = mdn
         qp.hl[:m] = hl
         qp.hu[:m] = hu
         self._tick = TickData(v0_mps=float(v_mps), a0_mps2=float(a_mps2),
@@ -927,36 +1002,39 @@ class FollowerMLD:
                    u_hi: np.ndarray) -> tuple[np.ndarray, ...]:
         """Interval bounds of the ego's x and v over k = 0..N on the feasible set, for inputs in
         ``[u_lo, u_hi]`` (a clipped to its hard bounds; both speed bounds are soft)."""
-        prm = self.params
-        N, ts = self.N, prm.step_s
-        tf = ts * prm.driveline_bandwidth_per_s
-        c1 = 1.0 - tf
-        amin, amax = prm.accel_min_mps2, prm.accel_max_mps2
-        ul, uh = u_lo.tolist(), u_hi.tolist()
+        return tuple(np.array(a) for a in self._interval_lists(
+            v0, a0, np.asarray(u_lo).tolist(), np.asarray(u_hi).tolist()))
+
+    def _interval_lists(self, v0: float, a0: float, ul: list[float],
+                        uh: list[float]) -> tuple[list[float], ...]:
+        """:meth:`_intervals` on lists (x_lo, x_hi, v_lo, v_hi at k = 0..N)."""
+        N, ts, tf, c1, amin, amax = self._iv_const
         xl = xh = 0.0
         vl = vh = float(v0)
         al = ah = float(a0)
-        out = [0.0] * (4 * (N + 1))
-        out[2 * (N + 1)] = vl
-        out[3 * (N + 1)] = vh
+        xlo = [0.0] * (N + 1)
+        xhi = [0.0] * (N + 1)
+        vlo = [vl] * (N + 1)
+        vhi = [vh] * (N + 1)
+        swap = c1 < 0.0
         for k in range(N):
             xl += ts * vl
             xh += ts * vh
             # the speed bounds are soft (slack s_v): no clipping
             vl += ts * al
             vh += ts * ah
-            if c1 >= 0.0:
-                al2, ah2 = c1 * al + tf * ul[k], c1 * ah + tf * uh[k]
-            else:
+            if swap:
                 al2, ah2 = c1 * ah + tf * ul[k], c1 * al + tf * uh[k]
+            else:
+                al2, ah2 = c1 * al + tf * ul[k], c1 * ah + tf * uh[k]
             al = amin if al2 < amin else (amax if al2 > amax else al2)
             ah = amin if ah2 < amin else (amax if ah2 > amax else ah2)
-            out[k + 1] = xl
-            out[N + 2 + k] = xh
-            out[2 * (N + 1) + k + 1] = vl
-            out[3 * (N + 1) + k + 1] = vh
-        arr = np.array(out).reshape(4, N + 1)
-        return arr[0], arr[1], arr[2], arr[3]
+            k1 = k + 1
+            xlo[k1] = xl
+            xhi[k1] = xh
+            vlo[k1] = vl
+            vhi[k1] = vh
+        return xlo, xhi, vlo, vhi
 
     # ------------------------------------------------------------------------------------------
     # views of the solution and the export

@@ -117,7 +117,7 @@ class SMPCController:
             return Command(u_mps2=float(prm.input_min_mps2), plan_v_mps=vs, plan_a_mps2=as_,
                            plan_x_m=xs, eb=eb, solved=False, info=info)
         x = res.x
-        u0 = float(np.clip(x[self.mld.iu[0]], prm.input_min_mps2, prm.input_max_mps2))
+        u0 = min(max(float(x[self.mld.iu[0]]), prm.input_min_mps2), prm.input_max_mps2)
         _, vs, as_ = self.mld.rollout(x)
         vs = np.maximum(vs, 0.0)
         xs = _positions(float(obs.x_m), v0, vs, ts)
@@ -129,8 +129,10 @@ class SMPCController:
 
 def _positions(x0_m: float, v0_mps: float, plan_v_mps: np.ndarray, ts: float) -> np.ndarray:
     """Forward-Euler positions at k = 1..N from the speeds at k = 0..N-1."""
-    v = np.r_[v0_mps, plan_v_mps[:-1]]
-    return x0_m + ts * np.cumsum(v)
+    v = np.empty(plan_v_mps.shape[0])
+    v[0] = v0_mps
+    v[1:] = plan_v_mps[:-1]
+    return x0_m + ts * v.cumsum()
 
 
 def mld_params(scenario: Any) -> MLDParams:
