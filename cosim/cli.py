@@ -196,7 +196,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"cosim: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("cosim: interrupted", file=sys.stderr)
+        hint = ("; finished runs are kept: rerun the same command to resume"
+                if args.command == "sweep" else "")
+        print(f"cosim: interrupted{hint}", file=sys.stderr)
         return 130
     except Exception as exc:  # anything else is a bug or an environment problem
         if args.debug:

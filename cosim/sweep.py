@@ -1298,26 +1298,10 @@ def _cmd_merge(args: argparse.Namespace) -> int:
 
 
 def _main(argv: Sequence[str] | None = None) -> int:
-    """``python -m cosim.sweep sweep|merge ...`` (the same commands as ``cosim``)."""
-    parser = argparse.ArgumentParser(prog="python -m cosim.sweep")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
-    add_commands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except ConfigError as exc:
-        print(f"cosim: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("cosim: interrupted; finished runs are kept: rerun the same command to resume",
-              file=sys.stderr)
-        return 130
-    except Exception as exc:
-        if args.debug:
-            traceback.print_exc()
-        print(f"cosim: error: {type(exc).__name__}: {exc} (rerun with --debug for the "
-              "traceback)", file=sys.stderr)
-        return 1
+    """``python -m cosim.sweep sweep|merge ...``: the same commands as ``cosim``."""
+    from .cli import main
+
+    return main(argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

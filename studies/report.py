@@ -251,25 +251,14 @@ def main(argv=None) -> int:
             missing.append(name)
             continue
         lines += [f"## Study `{name}`", ""]
-        if x is not None:
-            fig_name = f"{name}_eb.png"
-            if name == "latency":
-                for r in sorted(m["topology.r"].unique()):
-                    sub = m[m["topology.r"] == r]
-                    fn = f"latency_eb_r{r}.png"
-                    plot.save(plot.metric_vs_axis_figure(sub, x, group, "eb_duration_s",
-                                                         ylabel=f"total EB [s], r = {r}"),
-                              figs / fn)
-                    lines += [f"![{fn}](../figures/{fn})", ""]
-            else:
-                for r in sorted(m["topology.r"].unique()):
-                    sub = m[m["topology.r"] == r]
-                    fn = f"{name}_eb_r{r}.png"
-                    plot.save(plot.metric_vs_axis_figure(sub, x, group, "eb_duration_s",
-                                                         ylabel=f"total EB [s], r = {r}"),
-                              figs / fn)
-                    lines += [f"![{fn}](../figures/{fn})", ""]
-            del fig_name
+        if x is not None:  # one figure per look-ahead depth
+            for r in sorted(m["topology.r"].unique()):
+                fn = f"{name}_eb_r{r}.png"
+                plot.save(plot.metric_vs_axis_figure(m[m["topology.r"] == r], x, group,
+                                                     "eb_duration_s",
+                                                     ylabel=f"total EB [s], r = {r}"),
+                          figs / fn)
+                lines += [f"![{fn}](../figures/{fn})", ""]
         lines += _table(outcome_table(m, by))
         if name == "controllers":
             for per in sorted(m["channel.per"].unique()):
