@@ -370,6 +370,7 @@ class _Search:
             self._gi = np.arange(ev.e_index.size)
             self._mid = 0.5 * (self._grid[1:] + self._grid[:-1])
         self._free_bin = np.empty(0, dtype=np.int64)
+        self._viol_rows: np.ndarray | None = None
         # columns whose bounds propagation may tighten: integers and event deviations
         self._J = np.r_[self._int, ev.e_index if ev is not None else np.empty(0, np.int64)]
         self._nJi = self._int.size
@@ -522,6 +523,7 @@ class _Search:
         """The rounded (and repaired) relaxation solution if it satisfies every constraint
         (``snap_events=False``: integers only, the event deviations as they are)."""
         p = self.problem
+        self._viol_rows = None
         zr = z.copy()
         if self._int.size:
             zr[self._int] = z[self._int].round()
@@ -543,6 +545,7 @@ class _Search:
             cand = self._free_bin
             cand = cand[lb[cand] < ub[cand]] if cand.size else cand
             if cand.size == 0:
+                self._viol_rows = viol > 0.0
                 return None
             Gc = p.G[:, cand]
             for _ in range(2 * cand.size):
@@ -553,6 +556,7 @@ class _Search:
                           + np.maximum(self._hl_tol[:, None] - gn, 0.0)).sum(axis=0)
                 k = int(np.argmin(vn))
                 if vn[k] >= total:
+                    self._viol_rows = (gz > self._hu_tol) | (gz < self._hl_tol)
                     return None
                 zr[cand[k]] += d[k]
                 gz = gn[:, k].copy()
@@ -560,6 +564,7 @@ class _Search:
                 if total == 0.0:
                     break
             if total > 0.0:
+                self._viol_rows = (gz > self._hu_tol) | (gz < self._hl_tol)
                 return None
         if p.A is not None and p.A.shape[0]:
             if np.any(np.abs(p.A @ zr - p.b) > tol * (1.0 + np.abs(p.b))):
@@ -594,6 +599,13 @@ class _Search:
             free = lb[self._int] < ub[self._int]
             frac = np.where(free, np.abs(zi - np.round(zi)), 0.0)
             idx = np.flatnonzero(frac > self.int_tol)
+            vr = self._viol_rows
+            if idx.size > 1 and vr is not None and vr.any():
+                # prefer the fractional integers that enter a row the rounded (repaired)
+                # relaxation violates: the others can be read off the rest of the point
+                inv = (self.problem.G[vr][:, self._int[idx]] != 0.0).any(axis=0)
+                if inv.any():
+                    idx = idx[inv]
             if idx.size:
                 j = int(idx[0]) if self.branching == "first" else int(idx[np.argmax(frac[idx])])
                 return int(self._int[j]), math.floor(zi[j]), math.floor(zi[j]) + 1.0
