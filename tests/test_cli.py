@@ -91,3 +91,28 @@ def test_standstill_trace_start(tmp_path, capsys):
     assert (first.v_mps == 0.0).all()
     assert (first.loc[first.vehicle > 0, "gap_m"] - 2.0).abs().max() < 1e-9
     assert (ts.v_mps >= 0).all()
+
+
+def test_dump_miqp_writes_checkable_instances(tmp_path, capsys):
+    import numpy as np
+
+    from cosim.control import bnb
+    from cosim.control.mld import MIQP
+
+    dump = tmp_path / "miqp"
+    code, out, err = _run(["run", "--set", "duration_s=3", "--set", "channel.per=0.5",
+                           "--set", "topology.r=2", "--dump-miqp", str(dump), "--dump-every",
+                           "5", "--out", str(tmp_path / "o")], capsys)
+    assert code == 0, err
+    files = sorted(dump.glob("*.npz"))
+    assert len(files) == 9 * 6 and "dumped 54 MIQP instances" in out
+    for f in files[::9]:
+        m = MIQP.load(f)
+        with np.load(f) as raw:
+            assert {"P", "c", "A_eq", "b_eq", "G", "h", "lb", "ub", "integer", "x",
+                    "objective"} <= set(raw.files)
+        assert m.violation(m.extras["x"]) < 1e-6
+        assert m.objective(m.extras["x"]) == pytest.approx(float(m.extras["objective"]))
+        res = bnb.solve(m)
+        assert res.status == "optimal"
+        assert res.objective == pytest.approx(float(m.extras["objective"]), rel=1e-6, abs=1e-6)

@@ -111,3 +111,11 @@ def test_run_counts_packets_per_link(paper_linear_run):
     assert len(p) == 600 * 9  # 9 links, one beacon per period each
     assert (p.delivered == 1).all()
     assert paper_linear_run.metric("delivery_ratio") == 1.0
+
+
+def test_smpc_runs_are_deterministic(tmp_path):
+    sc = cosim.Scenario().with_overrides({"duration_s": 8.0, "channel.per": 0.5,
+                                          "topology.r": 3, "controller.name": "smpc"})
+    a = _csv_digest(cosim.run(sc), tmp_path, "a")
+    b = _csv_digest(cosim.run(sc), tmp_path, "b")
+    assert a == b
