@@ -590,6 +590,20 @@ class GPModel:
         var = self._s2 - (v * v).sum(1)
         return mu, np.sqrt(np.maximum(var, 0.0))
 
+    def _mean_speed(self, q: np.ndarray) -> np.ndarray:
+        """``predict(q)[0]`` for a 1-D float array ``q`` (no checks, no std)."""
+        u = (q[:, None] - self._times_s) * self._inv_sqrt2_gamma
+        e = np.exp(-(u * u))
+        c0, c1 = self._coef
+        return e @ self._alpha_s2 + (c0 if c1 == 0.0 else c0 + c1 * q)
+
+    def _speed_and_start(self, q: np.ndarray, x0_m: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """``predict(q)`` and ``position(x0_m, q[:1])[0]`` for a 1-D float array ``q`` in one
+        pass (the same numbers; no checks)."""
+        u = (q[:, None] - self._times_s) * self._inv_sqrt2_gamma
+        mu, std = self._mean_std(q, u)
+        return mu, std, float(self._position(float(x0_m), q[:1], u[:1])[0])
+
     def predict(self, times_s: Any) -> tuple[np.ndarray, np.ndarray]:
         """Latent (noise-free) predictive mean and standard deviation of the speed.
 

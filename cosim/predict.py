@@ -28,6 +28,8 @@ has beliefs.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .control.base import Belief
@@ -74,7 +76,7 @@ class Predictor:
             kind = "hold"
         elif age_us <= self.fresh_age_us:
             kind = "plan"
-        elif pkt.has_gp:
+        elif _has_gp(pkt):
             kind = "gp"
         else:
             kind = "hold"
@@ -87,7 +89,7 @@ class Predictor:
 
     def gp_model(self, pkt: Beacon):
         """The GP the packet carries (cached per packet), or ``None`` without one."""
-        if not pkt.has_gp:
+        if not _has_gp(pkt):
             return None
         if pkt.gp is not None:
             return pkt.gp
@@ -137,47 +139,80 @@ class Predictor:
             v_now = 0.0
         v = np.full(self.n + 1, v_now)
         x = self._euler_positions(x_now, v)
-        return Belief.create(pkt.sender, "hold", age_s, x, v, np.zeros(self.n + 1),
-                             np.full(self.n + 1, a), pkt.u_mps2)
+        return _belief(pkt.sender, "hold", age_s, x, v, np.zeros(self.n + 1),
+                       np.full(self.n + 1, float(a)), pkt.u_mps2)
 
     def _plan(self, pkt: Beacon, age_us: int) -> Belief:
         full_v = np.asarray(pkt.plan_v_mps)
-        grid = np.arange(len(full_v), dtype=float)
-        j = (age_us + pkt.t_gen_us - pkt.plan_t_us) / self.step_us + self._k
-        v = np.interp(j, grid, full_v, right=np.nan)
-        a = np.interp(j, grid, pkt.plan_a_mps2, right=np.nan)
-        missing = np.isnan(v)
-        if missing.any():
-            if pkt.has_gp:
-                v[missing] = self.gp_forecast(pkt, j[missing] * self.step_s)[0]
+        last = len(full_v) - 1
+        shift_us = age_us + pkt.t_gen_us - pkt.plan_t_us
+        j = shift_us / self.step_us + self._k
+        if shift_us % self.step_us == 0 and 0 <= shift_us <= last * self.step_us:
+            # the plan shifted by whole steps: np.interp at its grid points returns its values
+            # (bitwise), so take them directly; NaN beyond the plan, as interp(right=nan)
+            s = shift_us // self.step_us
+            m = min(self.n + 1, last + 1 - s)
+            v = np.full(self.n + 1, np.nan)
+            a = np.full(self.n + 1, np.nan)
+            v[:m] = full_v[s:s + m]
+            a[:m] = np.asarray(pkt.plan_a_mps2)[s:s + m]
+            x0 = float(pkt.plan_x_m[s])
+            missing = np.isnan(v)
+            if not missing.any():
+                missing = None
+        else:
+            grid = np.arange(len(full_v), dtype=float)
+            v = np.interp(j, grid, full_v, right=np.nan)
+            a = np.interp(j, grid, pkt.plan_a_mps2, right=np.nan)
+            missing = np.isnan(v)
+            if not missing.any():
+                missing = None
+            # position now: on the sender's own (Euler, piecewise-linear) predicted path
+            if j[0] <= last:
+                x0 = float(np.interp(j[0], grid, pkt.plan_x_m))
+            else:
+                x0 = pkt.plan_x_m[-1] + (j[0] - last) * self.step_s * full_v[-1]
+        if missing is not None:
+            if _has_gp(pkt):
+                v[missing] = self._gp_mean(pkt, j[missing] * self.step_s)
             else:
                 v[missing] = full_v[-1]
             a[missing] = _forward_difference(v, self.step_s)[missing]
-        # position now: on the sender's own (Euler, piecewise-linear) predicted path
-        last = len(full_v) - 1
-        if j[0] <= last:
-            x0 = float(np.interp(j[0], grid, pkt.plan_x_m))
-        else:
-            x0 = pkt.plan_x_m[-1] + (j[0] - last) * self.step_s * full_v[-1]
         x = self._euler_positions(x0, v)
-        return Belief.create(pkt.sender, "plan", age_us / US_PER_S, x, v, np.zeros(self.n + 1),
-                             a, pkt.u_mps2)
+        return _belief(pkt.sender, "plan", age_us / US_PER_S, x, v, np.zeros(self.n + 1), a,
+                       pkt.u_mps2)
 
     def _gp(self, pkt: Beacon, age_us: int) -> Belief:
         model = self.gp_model(pkt)
         q = (age_us + pkt.t_gen_us - pkt.plan_t_us) / US_PER_S + self._k * self.step_s
-        mean, std = model.predict(q)
-        x0 = float(model.position(pkt.plan_x_m[0], q[:1])[0])
+        mean, std, x0 = model._speed_and_start(q, pkt.plan_x_m[0])
         x = self._euler_positions(x0, mean)
         a = _forward_difference(mean, self.step_s)
-        return Belief.create(pkt.sender, "gp", age_us / US_PER_S, x, mean, std, a,
-                             pkt.u_mps2)
+        return _belief(pkt.sender, "gp", age_us / US_PER_S, x, mean, std, a, pkt.u_mps2)
+
+    def _gp_mean(self, pkt: Beacon, times_s: np.ndarray) -> np.ndarray:
+        """The GP's mean speed at ``times_s`` (as ``gp_forecast(...)[0]``, without the std)."""
+        return self.gp_model(pkt)._mean_speed(np.asarray(times_s, dtype=float))
 
     def _prune_models(self) -> None:
         newest: dict[int, int] = {}
         for s, q in self._models:
             newest[s] = max(newest.get(s, q), q)
         self._models = {k: m for k, m in self._models.items() if k[1] >= newest[k[0]] - 50}
+
+
+def _has_gp(pkt: Beacon) -> bool:
+    """``pkt.has_gp`` (the packet carries GP hyper-parameters)."""
+    return math.isfinite(pkt.gp_gamma_s)
+
+
+def _belief(sender: int, source: str, age_s: float, x: np.ndarray, v: np.ndarray,
+            std: np.ndarray, a: np.ndarray, u: float) -> Belief:
+    """A :class:`Belief` on arrays made here (float, owned by nobody else): they are frozen in
+    place instead of copied (``Belief.create`` copies)."""
+    for arr in (x, v, std, a):
+        arr.setflags(write=False)
+    return Belief(int(sender), source, float(age_s), x, v, std, a, float(u))
 
 
 def _forward_difference(v: np.ndarray, step_s: float) -> np.ndarray:
