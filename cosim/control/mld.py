@@ -695,6 +695,17 @@ class FollowerMLD:
         self._f_eb_v = flat("eb", self.idv)
         self._f_chi = flat("comfort_hi", self.ide)
         self._f_clo = flat("comfort_lo", self.ide)
+        # the per-tick G entries in the order update() produces them (without the EB-mode
+        # rows when the reference predecessor's terms are off: they are not written then)
+        parts = [self._f_vhi, self._f_vlo]
+        if self.ref is not None:
+            parts += [self._f_elo, self._f_ehi]
+        tail = [self._f_eb_e, self._f_eb_v, self._f_chi, self._f_clo]
+        self._f_all = np.concatenate(parts + tail)
+        self._f_noref = np.concatenate(parts[:2] + tail)
+        self._rows_list = {kind: r.tolist() for kind, r in self._row_slices.items()}
+        self._grid_lo = float(self.grid[0])
+        self._grid_hi = float(self.grid[-1])
         self._Gflat = self.qp.G.ravel(order="F")
         assert np.shares_memory(self._Gflat, self.qp.G)
         self._vthr = self.params.moving_speed_mps
@@ -785,7 +796,6 @@ class FollowerMLD:
             self._static_ue = False
 
         qp = self.qp
-        Gf = self._Gflat
         scale = self._scale
         scale[N:] = sigma
         nuv = self._nuv  # u and e are the first N + G variables
@@ -804,33 +814,36 @@ class FollowerMLD:
             Ls = self._L * scale
             qp.G[:m, :nuv] = Ls
         self._static_ue = not events_active
-        hl = self._lo - lt
-        hu = self._hi - lt
-        R = self._r
+        hl = (self._lo - lt).tolist()
+        hu = (self._hi - lt).tolist()
+        ltl = lt.tolist()
 
-        # bounds and presolve
-        lb, ub = qp.lb, qp.ub
+        # bounds and presolve, on Python floats (length-N recursions and a few row bounds;
+        # every value is computed with the same operations, in the same order, as the
+        # elementwise form it replaces) and written back once per array
+        lb = qp.lb.tolist()
+        ub = qp.ub.tolist()
+        o_u, o_e, o_t, o_de, o_dv = 0, N, self.n_core, self._s_de.start, self._s_dv.start
         umin, umax = prm.input_min_mps2, prm.input_max_mps2
-        s_e, s_t = self._s_e, self._s_t
+        inf = _INF
         if events_active:
-            lb[s_e] = self.grid[0]
-            ub[s_e] = self.grid[-1]
-            lb[s_t] = self._nlp_min
-            ub[s_t] = self._nlp_max
-            # an event on a step with zero std changes nothing but its probability: the centre
-            # cell (the most probable) is optimal
-            certain = sigma == 0.0
-            if certain.any():
-                lb[self.ie[certain]] = ub[self.ie[certain]] = 0.0
-                lb[self.it[certain]] = ub[self.it[certain]] = self._nlp_mid
+            g_lo, g_hi = self._grid_lo, self._grid_hi
+            for k, sk in enumerate(sigma.tolist()):
+                # an event on a step with zero std changes nothing but its probability: the
+                # centre cell (the most probable) is optimal
+                if sk == 0.0:
+                    lb[o_e + k] = ub[o_e + k] = 0.0
+                    lb[o_t + k] = ub[o_t + k] = self._nlp_mid
+                else:
+                    lb[o_e + k], ub[o_e + k] = g_lo, g_hi
+                    lb[o_t + k], ub[o_t + k] = self._nlp_min, self._nlp_max
         else:
-            lb[s_e] = 0.0
-            ub[s_e] = 0.0
-            lb[s_t] = self._nlp_mid
-            ub[s_t] = self._nlp_mid
+            for k in range(Gn):
+                lb[o_e + k] = ub[o_e + k] = 0.0
+                lb[o_t + k] = ub[o_t + k] = self._nlp_mid
         vthr = self._vthr
         dv0 = 1 if v_mps > vthr else 0
-        s_u, s_de, s_dv = self._s_u, self._s_de, self._s_dv
+        rows = self._rows_list
         # -- moving guard: speed bounds over the input box, then the comfort-implied bounds
         # on u (valid on the feasible set), then again with the tighter inputs
         u_lo = [umin] * N
@@ -839,22 +852,19 @@ class FollowerMLD:
         for _ in range(2):
             iv_in = u_hi
             iv_out = self._interval_lists(v_mps, a_mps2, u_lo, u_hi)
-            v_lo, v_hi = iv_out[2], iv_out[3]
-            if self._monotone:
-                vl = np.array(v_lo[1:N])
-                vh = np.array(v_hi[1:N])
-            else:
-                lb[s_u] = u_lo
-                ub[s_u] = u_hi
-                rh = R["mode_v_hi"]
-                aff_lo, aff_hi = _affine_bounds(Ls[rh], lt[rh], lb[:nuv], ub[:nuv])
-                vl = np.maximum(v_lo[1:N], aff_lo)
-                vh = np.minimum(v_hi[1:N], aff_hi)
+            vl = iv_out[2][1:N]
+            vh = iv_out[3][1:N]
+            if not self._monotone:
+                rh = self._row_slices["mode_v_hi"]
+                aff_lo, aff_hi = _affine_bounds(Ls[rh], lt[rh], np.array(u_lo + lb[o_e:o_e + Gn]),
+                                                np.array(u_hi + ub[o_e:o_e + Gn]))
+                vl = np.maximum(vl, aff_lo).tolist()
+                vh = np.minimum(vh, aff_hi).tolist()
             if not presolve:
                 break
             # while moving, EB means u = u_min, so the upper comfort bound is never relaxed:
             # u(k) <= u(k-1) + t_s u_max along every prefix of moving steps
-            moving = [dv0 == 1] + (vl > vthr).tolist()
+            moving = [dv0 == 1] + [x > vthr for x in vl]
             prev = u_prev_mps2
             uh = [umax] * N
             for k, mv in enumerate(moving):
@@ -868,126 +878,158 @@ class FollowerMLD:
             u_hi = uh
         if u_hi != iv_in:
             iv_out = self._interval_lists(v_mps, a_mps2, u_lo, u_hi)
-        ub[s_u] = u_hi
-        x_lo, x_hi, v_lo, v_hi = (np.array(a) for a in iv_out)
-        Mh = np.maximum(vh - vthr, 0.0)
-        ml = np.minimum(vl - vthr, 0.0)
-        Gf[self._f_vhi] = -Mh
-        Gf[self._f_vlo] = ml
-        rh, rl = R["mode_v_hi"], R["mode_v_lo"]
-        hl[rl] = ml + vthr - lt[rl]
-        hu[rh] = vthr - lt[rh]
-        lb[s_dv.start] = ub[s_dv.start] = dv0
-        if presolve:
-            one, zero = vl > vthr, vh < vthr
-            lb[s_dv.start + 1: s_dv.stop] = one
-            ub[s_dv.start + 1: s_dv.stop] = ~zero
-            fixed = one | zero  # the mode rows are then implied by the bounds that fixed the mode
-            hu[self._row_slices["mode_v_hi"][fixed]] = _INF
-            hl[self._row_slices["mode_v_lo"][fixed]] = -_INF
-        else:
-            lb[s_dv.start + 1: s_dv.stop] = 0.0
-            ub[s_dv.start + 1: s_dv.stop] = 1.0
+        x_lo, x_hi, v_lo, v_hi = iv_out
+        ub[o_u:o_u + N] = u_hi
+        gv: list[float] = []  # the per-tick G entries, in the order of self._f_all
+        r_vhi, r_vlo = rows["mode_v_hi"], rows["mode_v_lo"]
+        lb[o_dv] = ub[o_dv] = float(dv0)
+        for k in range(N - 1):
+            y = vh[k] - vthr
+            mh = y if not y < 0.0 else 0.0  # np.maximum(y, 0.0)
+            y = vl[k] - vthr
+            ml = y if not y > 0.0 else 0.0  # np.minimum(y, 0.0)
+            gv.append(-mh)
+            r = r_vlo[k]
+            hl[r] = ml + vthr - ltl[r]
+            r = r_vhi[k]
+            hu[r] = vthr - ltl[r]
+            if presolve:
+                one, zero = vl[k] > vthr, vh[k] < vthr
+                lb[o_dv + 1 + k] = 1.0 if one else 0.0
+                ub[o_dv + 1 + k] = 0.0 if zero else 1.0
+                if one or zero:  # the mode rows are then implied by the bounds that fixed it
+                    hu[r_vhi[k]] = inf
+                    hl[r_vlo[k]] = -inf
+            else:
+                lb[o_dv + 1 + k] = 0.0
+                ub[o_dv + 1 + k] = 1.0
+        for k in range(N - 1):
+            y = vl[k] - vthr
+            gv.append(y if not y > 0.0 else 0.0)
         # -- emergency-braking mode
         if ref_active:
             de0 = 1 if self._g0(theta) <= 0.0 else 0
-            rlo, rhi = R["mode_e_lo"], R["mode_e_hi"]
+            r_elo, r_ehi = rows["mode_e_lo"], rows["mode_e_hi"]
             # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
             cm = self._g_cm
-            xp_mean = self._xp_mean_map @ theta
-            xp_spread = self._xp_spread_map @ sigma
-            ego_lo = x_lo[1:N] + cm * v_lo[1:N]
-            ego_hi = x_hi[1:N] + cm * v_hi[1:N]
-            ghi = xp_mean + xp_spread - ego_lo
-            glo = xp_mean - xp_spread - ego_hi
+            xp_mean = (self._xp_mean_map @ theta).tolist()
+            xp_spread = (self._xp_spread_map @ sigma).tolist()
+            ghi = [xp_mean[k] + xp_spread[k] - (x_lo[k + 1] + cm * v_lo[k + 1])
+                   for k in range(N - 1)]
+            glo = [xp_mean[k] - xp_spread[k] - (x_hi[k + 1] + cm * v_hi[k + 1])
+                   for k in range(N - 1)]
             if not self._monotone:
-                aglo, aghi = _affine_bounds(Ls[rlo], lt[rlo], lb[:nuv], ub[:nuv])
-                ghi = np.minimum(ghi, aghi)
-                glo = np.maximum(glo, aglo)
-            Mh = np.maximum(ghi, 0.0)
-            ml = np.minimum(glo, 0.0)
-            Gf[self._f_elo] = -ml
-            Gf[self._f_ehi] = Mh
-            hu[rhi] = Mh - lt[rhi]
-            lb[s_de.start] = ub[s_de.start] = de0
-            if presolve:
-                one, zero = ghi < 0.0, glo > 0.0
-                lb[s_de.start + 1: s_de.stop] = one
-                ub[s_de.start + 1: s_de.stop] = ~zero
-                fixed = one | zero  # implied by the bounds that fixed the mode
-                hl[self._row_slices["mode_e_lo"][fixed]] = -_INF
-                hu[self._row_slices["mode_e_hi"][fixed]] = _INF
-            else:
-                lb[s_de.start + 1: s_de.stop] = 0.0
-                ub[s_de.start + 1: s_de.stop] = 1.0
+                rlo_a = self._row_slices["mode_e_lo"]
+                aglo, aghi = _affine_bounds(Ls[rlo_a], lt[rlo_a],
+                                            np.array(u_lo + lb[o_e:o_e + Gn]),
+                                            np.array(u_hi + ub[o_e:o_e + Gn]))
+                ghi = np.minimum(ghi, aghi).tolist()
+                glo = np.maximum(glo, aglo).tolist()
+            mls = []
+            lb[o_de] = ub[o_de] = float(de0)
+            for k in range(N - 1):
+                y = ghi[k]
+                mh = y if not y < 0.0 else 0.0
+                y = glo[k]
+                ml = y if not y > 0.0 else 0.0
+                mls.append(mh)
+                gv.append(-ml)
+                r = r_ehi[k]
+                hu[r] = mh - ltl[r]
+                if presolve:
+                    one, zero = ghi[k] < 0.0, glo[k] > 0.0
+                    lb[o_de + 1 + k] = 1.0 if one else 0.0
+                    ub[o_de + 1 + k] = 0.0 if zero else 1.0
+                    if one or zero:  # implied by the bounds that fixed the mode
+                        hl[r_elo[k]] = -inf
+                        hu[r_ehi[k]] = inf
+                else:
+                    lb[o_de + 1 + k] = 0.0
+                    ub[o_de + 1 + k] = 1.0
+            gv += mls
         else:
             de0 = 0
-            lb[s_de] = 0.0
-            ub[s_de] = 0.0
+            for k in range(N):
+                lb[o_de + k] = ub[o_de + k] = 0.0
             for kind in ("gap", "mode_e_lo", "mode_e_hi"):
-                r = R[kind]
-                hl[r] = -_INF
-                hu[r] = _INF
+                for r in rows[kind]:
+                    hl[r] = -inf
+                    hu[r] = inf
         # -- soft constraints whose rows the bounds already satisfy: rows dropped, slack fixed
         # to 0 (with no row left its only term is its penalty, so 0 is its optimum)
         if presolve:
-            red_lo = v_lo[1:] > 0.0
-            red_hi = v_hi[1:] < prm.speed_max_mps
-            hl[self._row_slices["speed_lo"][red_lo]] = -_INF
-            hu[self._row_slices["speed_hi"][red_hi]] = _INF
-            sv_off = bool(red_lo.all() and red_hi.all())
+            vmax = prm.speed_max_mps
+            r_slo, r_shi = rows["speed_lo"], rows["speed_hi"]
+            sv_off = True
+            for k in range(N):
+                if v_lo[k + 1] > 0.0:
+                    hl[r_slo[k]] = -inf
+                else:
+                    sv_off = False
+                if v_hi[k + 1] < vmax:
+                    hu[r_shi[k]] = inf
+                else:
+                    sv_off = False
             if ref_active:
-                d_lo = (self._d_mean_map @ theta - self._d_spread_map @ sigma
-                        - x_hi[1:] - self._d_cm * v_hi[1:])
-                red_gap = d_lo > 0.0
-                hl[self._row_slices["gap"][red_gap]] = -_INF
-                s_off = bool(red_gap.all())
+                dmt = (self._d_mean_map @ theta).tolist()
+                dss = (self._d_spread_map @ sigma).tolist()
+                dcm = self._d_cm
+                r_gap = rows["gap"]
+                s_off = True
+                for k in range(N):
+                    if dmt[k] - dss[k] - x_hi[k + 1] - dcm * v_hi[k + 1] > 0.0:
+                        hl[r_gap[k]] = -inf
+                    else:
+                        s_off = False
             else:
                 s_off = True
         else:
             sv_off = s_off = False
         lb[self.i_sv] = 0.0
-        ub[self.i_sv] = 0.0 if sv_off else _INF
+        ub[self.i_sv] = 0.0 if sv_off else inf
         lb[self.i_s] = 0.0
-        ub[self.i_s] = 0.0 if s_off else _INF
+        ub[self.i_s] = 0.0 if s_off else inf
         # -- comfort-implied lower input bounds along the prefix of steps that cannot be EB
-        never_eb = (ub[s_de] == 0.0).tolist() if presolve else [False] * N
         prev = u_prev_mps2
         ul = [umin] * N
         for k in range(N):
-            if never_eb[k]:
+            if presolve and ub[o_de + k] == 0.0:
                 prev = prev + ts * umin
                 if prev < umin:
                     prev = umin
                 ul[k] = prev
             else:
                 prev = umin
-        lb[s_u] = ul
+        lb[o_u:o_u + N] = ul
         # -- emergency braking forces u = u_min: u(k) <= u_min + D_k (2 - delta_e - delta_v)
-        u_hi_a = ub[s_u]
-        dk = u_hi_a - umin
-        Gf[self._f_eb_e] = dk
-        Gf[self._f_eb_v] = dk
-        eb = R["eb"]
-        hu[eb] = umin + 2.0 * dk - lt[eb]
-        if presolve:  # with either mode fixed to 0 the row reads u(k) <= u_hi(k): implied
-            hu[self._row_slices["eb"][(ub[s_de] == 0.0) | (ub[s_dv] == 0.0)]] = _INF
-        # -- comfort rows, relaxed by delta_e (big-M from the input bounds)
-        u_hi_prev = np.empty(N)
-        u_hi_prev[0] = u_prev_mps2
-        u_hi_prev[1:] = u_hi_a[:-1]
-        u_lo_prev = np.empty(N)
-        u_lo_prev[0] = u_prev_mps2
-        u_lo_prev[1:] = ul[:-1]
-        mdn = np.maximum(0.0, ts * umin - (umin - u_hi_prev))
-        mup = np.maximum(0.0, u_hi_a - u_lo_prev - ts * umax)
-        # while moving, EB mode means u = u_min: the upper comfort bound then holds by itself,
-        # so it needs no relaxation (exact, and a much tighter relaxation)
-        mup[lb[s_dv] == 1.0] = 0.0
-        Gf[self._f_chi] = -mup
-        Gf[self._f_clo] = mdn
+        dk = [x - umin for x in u_hi]
+        gv += dk
+        gv += dk
+        r_eb = rows["eb"]
+        for k in range(N):
+            r = r_eb[k]
+            hu[r] = umin + 2.0 * dk[k] - ltl[r]
+            # with either mode fixed to 0 the row reads u(k) <= u_hi(k): implied
+            if presolve and (ub[o_de + k] == 0.0 or ub[o_dv + k] == 0.0):
+                hu[r] = inf
+        # -- comfort rows, relaxed by delta_e (big-M from the input bounds); while moving, EB
+        # mode means u = u_min: the upper comfort bound then holds by itself, so it needs no
+        # relaxation (exact, and a much tighter relaxation)
+        tsmin, tsmax = ts * umin, ts * umax
+        prev_hi = prev_lo = u_prev_mps2
+        mdn = []
+        for k in range(N):
+            y = tsmin - (umin - prev_hi)
+            mdn.append(0.0 if 0.0 >= y else y)  # np.maximum(0.0, y)
+            y = u_hi[k] - prev_lo - tsmax
+            gv.append(-(0.0 if lb[o_dv + k] == 1.0 or 0.0 >= y else y))
+            prev_hi, prev_lo = u_hi[k], ul[k]
+        gv += mdn
+        self._Gflat[self._f_all if ref_active else self._f_noref] = gv
         qp.hl[:m] = hl
         qp.hu[:m] = hu
+        qp.lb[:] = lb
+        qp.ub[:] = ub
         self._tick = TickData(v0_mps=float(v_mps), a0_mps2=float(a_mps2),
                               u_prev_mps2=float(u_prev_mps2), ref_active=ref_active,
                               events_active=events_active, delta_e0=int(de0),
