@@ -19,6 +19,7 @@ go to the manifest only.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -39,9 +40,28 @@ __all__ = ["RunResult", "versions"]
 DEPENDENCIES = ("numpy", "scipy", "simpy", "piqp", "networkx", "pandas", "daqp")
 
 
+def _git_commit() -> str:
+    """The commit of the cosim source tree, when it is a git checkout (else "unknown")."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=5)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--", "cosim"],
+                               capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if head.returncode:
+        return "unknown"
+    return head.stdout.strip() + ("+modified" if dirty.stdout.strip() else "")
+
+
+@functools.cache
 def versions() -> dict[str, str]:
-    """Versions of cosim, Python and the dependencies that shape results."""
-    out = {"python": platform.python_version()}
+    """Versions of cosim (and its git commit), Python and the dependencies that shape
+    results (computed once per process)."""
+    out = {"python": platform.python_version(), "cosim_git": _git_commit()}
     for name in ("cosim", *DEPENDENCIES):
         try:
             out[name] = metadata.version(name)
@@ -128,7 +148,7 @@ class RunResult:
             "config_hash": sc.config_hash(),
             "seed": sc.seed,
             "trial": sc.trial,
-            "versions": versions(),
+            "versions": dict(versions()),
             "timing": {"wall_time_s": tr.wall_time_s, "simpy_events": tr.events,
                        "events_per_s": tr.events / tr.wall_time_s if tr.wall_time_s else None,
                        "solve_time_s_total": float(tr.solve_time_s.sum()),
