@@ -20,7 +20,8 @@ from .engine import SOURCE_CODES, RunTrace
 __all__ = ["compute_metrics", "true_gaps"]
 
 MOVING_FOR_TIME_GAP_MPS = 5.0
-"""Time-gap statistics use only ticks where the follower drives faster than this."""
+"""Time-gap statistics use only ticks where the follower drives faster than this. The time gap
+is the spacing policy's headway (d - d_s) / v, equal to tau at the equilibrium gap."""
 
 
 def true_gaps(trace: RunTrace, length_m: float) -> np.ndarray:
@@ -54,7 +55,8 @@ def compute_metrics(trace: RunTrace, sc: Scenario) -> pd.DataFrame:
     gap_err = gaps - desired
     moving = trace.v_mps > MOVING_FOR_TIME_GAP_MPS
     with np.errstate(invalid="ignore", divide="ignore"):
-        time_gap = np.where(moving, gaps / trace.v_mps, np.nan)
+        # the spacing policy's time headway: (d - d_s) / v, tau at equilibrium
+        time_gap = np.where(moving, (gaps - pl.standstill_m) / trace.v_mps, np.nan)
     max_jerk, rms_jerk = _jerk(trace, sc)
     eb = trace.eb
     eb_onsets = (eb[1:] & ~eb[:-1]).sum(axis=0) + eb[0]
