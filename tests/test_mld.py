@@ -246,3 +246,23 @@ def test_save_load_roundtrip(tmp_path) -> None:
     res2 = bnb.solve(back)
     assert res2.objective == pytest.approx(float(back.extras["objective"]), rel=1e-9)
     assert back.objective(back.extras["x"]) == pytest.approx(res.objective, rel=1e-12)
+
+
+def test_presolve_leaves_a_tied_guard_free() -> None:
+    """The slowest input sequence the comfort bound allows reaches the guard threshold exactly
+    at k = 3 (0.6 + 0.1 (0.6 + 0.9 + 0.5) = 0.8 m/s): the guard is tied there and may take
+    either mode. A presolve decision from an interval bound above the threshold by rounding
+    only (0.8000000000000002) forced EB and made the optimum 10 % worse."""
+    mld = FollowerMLD(1, (0,), PRM)
+    v0 = 0.8 - TS * (0.6 + (1.3 - 0.4) + (1.3 - 0.8))
+    b = _belief(0, 100.0 + PRM.length_m + 1.94, np.full(N + 1, 0.2))
+    objs = []
+    for presolve in (True, False):
+        mld.update(v0, 0.6, 1.3, 100.0, {0: b}, presolve=presolve)
+        if presolve:
+            assert mld.qp.lb[mld.idv[3]] == 0.0  # the tied guard stays free
+            assert mld.qp.lb[mld.iu[1]] > PRM.input_min_mps2  # the comfort-implied bounds
+        res = bnb.BranchAndBound(mld.qp).solve()
+        assert res.status == "optimal"
+        objs.append(res.objective + mld.constant)
+    assert objs[0] == pytest.approx(objs[1], rel=1e-9)

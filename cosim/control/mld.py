@@ -46,6 +46,8 @@ from .base import Belief
 __all__ = ["MLDParams", "MIQP", "FollowerMLD", "event_grid", "TickData"]
 
 _INF = math.inf
+_MODE_MARGIN = 1e-6
+"""Presolve margin of the mode decisions (m/s for the guard, m for the EB mode)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -844,42 +846,76 @@ class FollowerMLD:
         vthr = self._vthr
         dv0 = 1 if v_mps > vthr else 0
         rows = self._rows_list
-        # -- moving guard: speed bounds over the input box, then the comfort-implied bounds
-        # on u (valid on the feasible set), then again with the tighter inputs
+        # a mode at k >= 1 is presolved only when the interval bound decides it by more than
+        # this margin: at a tie (the bound attained exactly at the threshold) either mode is
+        # allowed, and a decision at rounding level would cut one of them off
+        tie = _MODE_MARGIN
+        v_one, v_zero = vthr + tie, vthr - tie
+        if ref_active:
+            de0 = 1 if self._g0(theta) <= 0.0 else 0
+            # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
+            cm = self._g_cm
+            xp_mean = (self._xp_mean_map @ theta).tolist()
+            xp_spread = (self._xp_spread_map @ sigma).tolist()
+        else:
+            de0 = 0
+        # -- interval bounds of the ego's x and v over the input box, the modes they decide,
+        # and the comfort-implied input bounds those modes give (valid on the feasible set),
+        # repeated with the tighter box until nothing changes: the upper comfort bound holds
+        # at k where the guard is known to be set (EB then means u = u_min) or EB is
+        # impossible, the lower one where EB is impossible, so u(k) <= u(k-1) + t_s u_max
+        # and u(k) >= u(k-1) + t_s u_min along the prefixes of such steps
         u_lo = [umin] * N
         u_hi = [umax] * N
-        iv_in = iv_out = None
-        for _ in range(2):
-            iv_in = u_hi
-            iv_out = self._interval_lists(v_mps, a_mps2, u_lo, u_hi)
-            vl = iv_out[2][1:N]
-            vh = iv_out[3][1:N]
+        ghi = glo = None
+        for _ in range(4):
+            x_lo, x_hi, v_lo, v_hi = self._interval_lists(v_mps, a_mps2, u_lo, u_hi)
+            vl = v_lo[1:N]
+            vh = v_hi[1:N]
             if not self._monotone:
+                box_lo = np.array(u_lo + lb[o_e:o_e + Gn])
+                box_hi = np.array(u_hi + ub[o_e:o_e + Gn])
                 rh = self._row_slices["mode_v_hi"]
-                aff_lo, aff_hi = _affine_bounds(Ls[rh], lt[rh], np.array(u_lo + lb[o_e:o_e + Gn]),
-                                                np.array(u_hi + ub[o_e:o_e + Gn]))
+                aff_lo, aff_hi = _affine_bounds(Ls[rh], lt[rh], box_lo, box_hi)
                 vl = np.maximum(vl, aff_lo).tolist()
                 vh = np.minimum(vh, aff_hi).tolist()
+            if ref_active:
+                ghi = [xp_mean[k] + xp_spread[k] - (x_lo[k + 1] + cm * v_lo[k + 1])
+                       for k in range(N - 1)]
+                glo = [xp_mean[k] - xp_spread[k] - (x_hi[k + 1] + cm * v_hi[k + 1])
+                       for k in range(N - 1)]
+                if not self._monotone:
+                    rlo_a = self._row_slices["mode_e_lo"]
+                    aglo, aghi = _affine_bounds(Ls[rlo_a], lt[rlo_a], box_lo, box_hi)
+                    ghi = np.minimum(ghi, aghi).tolist()
+                    glo = np.maximum(glo, aglo).tolist()
             if not presolve:
                 break
-            # while moving, EB means u = u_min, so the upper comfort bound is never relaxed:
-            # u(k) <= u(k-1) + t_s u_max along every prefix of moving steps
-            moving = [dv0 == 1] + [x > vthr for x in vl]
-            prev = u_prev_mps2
+            guard = [dv0 == 1] + [x > v_one for x in vl]
+            no_eb = ([de0 == 0] + [g > tie for g in glo]) if ref_active else [True] * N
             uh = [umax] * N
-            for k, mv in enumerate(moving):
-                if mv:
-                    prev = prev + ts * umax
-                    if prev > umax:
-                        prev = umax
-                    uh[k] = prev
+            ul = [umin] * N
+            ph = pl = u_prev_mps2
+            for k in range(N):
+                if guard[k] or no_eb[k]:
+                    ph = ph + ts * umax
+                    if ph > umax:
+                        ph = umax
+                    uh[k] = ph
                 else:
-                    prev = umax
-            u_hi = uh
-        if u_hi != iv_in:
-            iv_out = self._interval_lists(v_mps, a_mps2, u_lo, u_hi)
-        x_lo, x_hi, v_lo, v_hi = iv_out
+                    ph = umax
+                if no_eb[k]:
+                    pl = pl + ts * umin
+                    if pl < umin:
+                        pl = umin
+                    ul[k] = pl
+                else:
+                    pl = umin
+            if uh == u_hi and ul == u_lo:
+                break
+            u_hi, u_lo = uh, ul
         ub[o_u:o_u + N] = u_hi
+        lb[o_u:o_u + N] = u_lo
         gv: list[float] = []  # the per-tick G entries, in the order of self._f_all
         r_vhi, r_vlo = rows["mode_v_hi"], rows["mode_v_lo"]
         lb[o_dv] = ub[o_dv] = float(dv0)
@@ -894,7 +930,7 @@ class FollowerMLD:
             r = r_vhi[k]
             hu[r] = vthr - ltl[r]
             if presolve:
-                one, zero = vl[k] > vthr, vh[k] < vthr
+                one, zero = vl[k] > v_one, vh[k] < v_zero
                 lb[o_dv + 1 + k] = 1.0 if one else 0.0
                 ub[o_dv + 1 + k] = 0.0 if zero else 1.0
                 if one or zero:  # the mode rows are then implied by the bounds that fixed it
@@ -908,23 +944,7 @@ class FollowerMLD:
             gv.append(y if not y > 0.0 else 0.0)
         # -- emergency-braking mode
         if ref_active:
-            de0 = 1 if self._g0(theta) <= 0.0 else 0
             r_elo, r_ehi = rows["mode_e_lo"], rows["mode_e_hi"]
-            # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
-            cm = self._g_cm
-            xp_mean = (self._xp_mean_map @ theta).tolist()
-            xp_spread = (self._xp_spread_map @ sigma).tolist()
-            ghi = [xp_mean[k] + xp_spread[k] - (x_lo[k + 1] + cm * v_lo[k + 1])
-                   for k in range(N - 1)]
-            glo = [xp_mean[k] - xp_spread[k] - (x_hi[k + 1] + cm * v_hi[k + 1])
-                   for k in range(N - 1)]
-            if not self._monotone:
-                rlo_a = self._row_slices["mode_e_lo"]
-                aglo, aghi = _affine_bounds(Ls[rlo_a], lt[rlo_a],
-                                            np.array(u_lo + lb[o_e:o_e + Gn]),
-                                            np.array(u_hi + ub[o_e:o_e + Gn]))
-                ghi = np.minimum(ghi, aghi).tolist()
-                glo = np.maximum(glo, aglo).tolist()
             mls = []
             lb[o_de] = ub[o_de] = float(de0)
             for k in range(N - 1):
@@ -937,7 +957,7 @@ class FollowerMLD:
                 r = r_ehi[k]
                 hu[r] = mh - ltl[r]
                 if presolve:
-                    one, zero = ghi[k] < 0.0, glo[k] > 0.0
+                    one, zero = ghi[k] < -tie, glo[k] > tie
                     lb[o_de + 1 + k] = 1.0 if one else 0.0
                     ub[o_de + 1 + k] = 0.0 if zero else 1.0
                     if one or zero:  # implied by the bounds that fixed the mode
@@ -948,7 +968,6 @@ class FollowerMLD:
                     ub[o_de + 1 + k] = 1.0
             gv += mls
         else:
-            de0 = 0
             for k in range(N):
                 lb[o_de + k] = ub[o_de + k] = 0.0
             for kind in ("gap", "mode_e_lo", "mode_e_hi"):
@@ -989,18 +1008,6 @@ class FollowerMLD:
         ub[self.i_sv] = 0.0 if sv_off else inf
         lb[self.i_s] = 0.0
         ub[self.i_s] = 0.0 if s_off else inf
-        # -- comfort-implied lower input bounds along the prefix of steps that cannot be EB
-        prev = u_prev_mps2
-        ul = [umin] * N
-        for k in range(N):
-            if presolve and ub[o_de + k] == 0.0:
-                prev = prev + ts * umin
-                if prev < umin:
-                    prev = umin
-                ul[k] = prev
-            else:
-                prev = umin
-        lb[o_u:o_u + N] = ul
         # -- emergency braking forces u = u_min: u(k) <= u_min + D_k (2 - delta_e - delta_v)
         dk = [x - umin for x in u_hi]
         gv += dk
@@ -1023,7 +1030,7 @@ class FollowerMLD:
             mdn.append(0.0 if 0.0 >= y else y)  # np.maximum(0.0, y)
             y = u_hi[k] - prev_lo - tsmax
             gv.append(-(0.0 if lb[o_dv + k] == 1.0 or 0.0 >= y else y))
-            prev_hi, prev_lo = u_hi[k], ul[k]
+            prev_hi, prev_lo = u_hi[k], u_lo[k]
         gv += mdn
         self._Gflat[self._f_all if ref_active else self._f_noref] = gv
         qp.hl[:m] = hl
