@@ -371,6 +371,7 @@ class _Search:
             self._mid = 0.5 * (self._grid[1:] + self._grid[:-1])
         self._free_bin = np.empty(0, dtype=np.int64)
         self._viol_rows: np.ndarray | None = None
+        self._int_nz: np.ndarray | None = None  # G[:, integer] != 0, built on first use
         # columns whose bounds propagation may tighten: integers and event deviations
         self._J = np.r_[self._int, ev.e_index if ev is not None else np.empty(0, np.int64)]
         self._nJi = self._int.size
@@ -384,6 +385,7 @@ class _Search:
             binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
             nocost = (p.c[ints] == 0.0) & ~(p.P[:, ints] != 0.0).any(axis=0)
             self._free_bin = ints[binary & nocost]
+        self._int_nz = None
         tol = self.feas_tol
         with np.errstate(invalid="ignore"):
             self._hu_tol = p.hu + tol * (1.0 + np.abs(p.hu))
@@ -548,21 +550,21 @@ class _Search:
                 self._viol_rows = viol > 0.0
                 return None
             Gc = p.G[:, cand]
-            for _ in range(2 * cand.size):
-                d = 1.0 - 2.0 * zr[cand]
-                gn = gz[:, None] + Gc * d[None, :]
-                with np.errstate(invalid="ignore"):
-                    vn = (np.maximum(gn - self._hu_tol[:, None], 0.0)
-                          + np.maximum(self._hl_tol[:, None] - gn, 0.0)).sum(axis=0)
-                k = int(np.argmin(vn))
-                if vn[k] >= total:
-                    self._viol_rows = (gz > self._hu_tol) | (gz < self._hl_tol)
-                    return None
-                zr[cand[k]] += d[k]
-                gz = gn[:, k].copy()
-                total = float(vn[k])
-                if total == 0.0:
-                    break
+            hu_t, hl_t = self._hu_tol[:, None], self._hl_tol[:, None]
+            with np.errstate(invalid="ignore"):
+                for _ in range(2 * cand.size):
+                    d = 1.0 - 2.0 * zr[cand]
+                    gn = gz[:, None] + Gc * d[None, :]
+                    vn = (np.maximum(gn - hu_t, 0.0) + np.maximum(hl_t - gn, 0.0)).sum(axis=0)
+                    k = int(vn.argmin())
+                    if vn[k] >= total:
+                        self._viol_rows = (gz > self._hu_tol) | (gz < self._hl_tol)
+                        return None
+                    zr[cand[k]] += d[k]
+                    gz = gn[:, k].copy()
+                    total = float(vn[k])
+                    if total == 0.0:
+                        break
             if total > 0.0:
                 self._viol_rows = (gz > self._hu_tol) | (gz < self._hl_tol)
                 return None
@@ -597,13 +599,16 @@ class _Search:
         if self._int.size:
             zi = z[self._int]
             free = lb[self._int] < ub[self._int]
-            frac = np.where(free, np.abs(zi - np.round(zi)), 0.0)
-            idx = np.flatnonzero(frac > self.int_tol)
+            frac = np.abs(zi - zi.round())
+            frac[~free] = 0.0
+            idx = (frac > self.int_tol).nonzero()[0]
             vr = self._viol_rows
             if idx.size > 1 and vr is not None and vr.any():
                 # prefer the fractional integers that enter a row the rounded (repaired)
                 # relaxation violates: the others can be read off the rest of the point
-                inv = (self.problem.G[vr][:, self._int[idx]] != 0.0).any(axis=0)
+                if self._int_nz is None:
+                    self._int_nz = self.problem.G[:, self._int] != 0.0
+                inv = self._int_nz[vr][:, idx].any(axis=0)
                 if inv.any():
                     idx = idx[inv]
             if idx.size:
