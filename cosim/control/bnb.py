@@ -370,6 +370,7 @@ class _Search:
             self._gi = np.arange(ev.e_index.size)
             self._mid = 0.5 * (self._grid[1:] + self._grid[:-1])
         self._free_bin = np.empty(0, dtype=np.int64)
+        self._tick_ready = False
         self._viol_rows: np.ndarray | None = None
         self._int_nz: np.ndarray | None = None  # G[:, integer] != 0, built on first use
         # columns whose bounds propagation may tighten: integers and event deviations
@@ -379,6 +380,17 @@ class _Search:
 
     def refresh(self) -> None:
         """Per-tick preparation (the problem's arrays changed)."""
+        self._tick_ready = False  # see _prepare_search, done when the search needs it
+        self._prop_ready = False
+        self._piqp.stale = True
+        if self._piqp2 is not None:
+            self._piqp2.stale = True
+        if self._daqp is not None:
+            self._daqp.stale = True
+
+    def _prepare_search(self) -> None:
+        """What rounding and branching need of this tick's data (cost-free binaries, the row
+        tolerances); not needed by a problem with nothing to branch on."""
         p = self.problem
         ints = self._int
         if ints.size:
@@ -390,12 +402,7 @@ class _Search:
         with np.errstate(invalid="ignore"):
             self._hu_tol = p.hu + tol * (1.0 + np.abs(p.hu))
             self._hl_tol = p.hl - tol * (1.0 + np.abs(p.hl))
-        self._prop_ready = False
-        self._piqp.stale = True
-        if self._piqp2 is not None:
-            self._piqp2.stale = True
-        if self._daqp is not None:
-            self._daqp.stale = True
+        self._tick_ready = True
 
     def _prepare_propagation(self) -> None:
         """The per-tick matrices of the bound propagation (built on first use)."""
@@ -646,11 +653,14 @@ class _Search:
                 if ev is not None:
                     j = np.searchsorted(self._mid, z[ev.e_index])
                     z[ev.t_index] = self._phi[self._gi, j]
-                return BnBResult("optimal", z, p.objective(z), 1, n_qp, 0.0, bound=p.objective(z),
+                obj = p.objective(z)
+                return BnBResult("optimal", z, obj, 1, n_qp, 0.0, bound=obj,
                                  info={"failures": 0, "propagated": 0})
             status = "infeasible" if st == _INFEASIBLE else "error"
             return BnBResult(status, None, _INF, 1, n_qp, 0.0,
                              info={"failures": int(st == _FAILED), "propagated": 0})
+        if not self._tick_ready:
+            self._prepare_search()
         inc_z: np.ndarray | None = None
         inc = _INF
         nodes = qps = failures = propagated = 0
