@@ -865,10 +865,19 @@ class FollowerMLD:
         # at k where the guard is known to be set (EB then means u = u_min) or EB is
         # impossible, the lower one where EB is impossible, so u(k) <= u(k-1) + t_s u_max
         # and u(k) >= u(k-1) + t_s u_min along the prefixes of such steps
-        u_lo = [umin] * N
-        u_hi = [umax] * N
-        ghi = glo = None
-        for _ in range(4):
+        if self._monotone:
+            # causal: x(k), v(k) depend on the inputs before k - 1 only, so one forward sweep
+            # reaches the fixed point
+            u_lo, u_hi, x_lo, x_hi, v_lo, v_hi, ghi, glo = self._presolve_sweep(
+                v_mps, a_mps2, u_prev_mps2, dv0, de0,
+                (xp_mean, xp_spread) if ref_active else None, presolve)
+            vl = v_lo[1:N]
+            vh = v_hi[1:N]
+        else:
+            u_lo = [umin] * N
+            u_hi = [umax] * N
+            ghi = glo = None
+        for _ in range(0 if self._monotone else N + 1):
             x_lo, x_hi, v_lo, v_hi = self._interval_lists(v_mps, a_mps2, u_lo, u_hi)
             vl = v_lo[1:N]
             vh = v_hi[1:N]
@@ -1053,6 +1062,81 @@ class FollowerMLD:
         ``[u_lo, u_hi]`` (a clipped to its hard bounds; both speed bounds are soft)."""
         return tuple(np.array(a) for a in self._interval_lists(
             v0, a0, np.asarray(u_lo).tolist(), np.asarray(u_hi).tolist()))
+
+    def _presolve_sweep(self, v0: float, a0: float, u_prev: float, dv0: int, de0: int,
+                        xp: tuple[list[float], list[float]] | None,
+                        presolve: bool) -> tuple[list[float], ...]:
+        """The fixed point of the interval bounds, the modes they decide and the comfort-implied
+        input bounds, in one forward sweep (monotone model: the same numbers as iterating
+        :meth:`_interval_lists` and the prefix rules of :meth:`update` until nothing changes).
+
+        Returns u_lo, u_hi (k = 0..N-1), x_lo, x_hi, v_lo, v_hi (k = 0..N) and the bounds
+        ghi, glo of the EB-mode expression at k = 1..N-1 (None without the reference)."""
+        N, ts, tf, c1, amin, amax = self._iv_const
+        prm = self.params
+        umin, umax = prm.input_min_mps2, prm.input_max_mps2
+        vthr, tie = self._vthr, _MODE_MARGIN
+        v_one = vthr + tie
+        cm = self._g_cm
+        xl = xh = 0.0
+        vl = vh = float(v0)
+        al = ah = float(a0)
+        xlo = [0.0] * (N + 1)
+        xhi = [0.0] * (N + 1)
+        vlo = [vl] * (N + 1)
+        vhi = [vh] * (N + 1)
+        ul = [umin] * N
+        uh = [umax] * N
+        ghi: list[float] | None = None
+        glo: list[float] | None = None
+        if xp is not None:
+            xp_mean, xp_spread = xp
+            ghi = [0.0] * (N - 1)
+            glo = [0.0] * (N - 1)
+        ph = pl = u_prev
+        for k in range(N):
+            # the modes at k (from x(k), v(k)), then the input bounds at k
+            if k == 0:
+                guard = dv0 == 1
+                no_eb = de0 == 0 if xp is not None else True
+            else:
+                guard = vl > v_one
+                if xp is not None:
+                    ghi[k - 1] = xp_mean[k - 1] + xp_spread[k - 1] - (xl + cm * vl)
+                    g = xp_mean[k - 1] - xp_spread[k - 1] - (xh + cm * vh)
+                    glo[k - 1] = g
+                    no_eb = g > tie
+                else:
+                    no_eb = True
+            if presolve:
+                if guard or no_eb:
+                    ph = ph + ts * umax
+                    if ph > umax:
+                        ph = umax
+                    uh[k] = ph
+                else:
+                    ph = umax
+                if no_eb:
+                    pl = pl + ts * umin
+                    if pl < umin:
+                        pl = umin
+                    ul[k] = pl
+                else:
+                    pl = umin
+            xl += ts * vl
+            xh += ts * vh
+            # the speed bounds are soft (slack s_v): no clipping
+            vl += ts * al
+            vh += ts * ah
+            al2, ah2 = c1 * al + tf * ul[k], c1 * ah + tf * uh[k]
+            al = amin if al2 < amin else (amax if al2 > amax else al2)
+            ah = amin if ah2 < amin else (amax if ah2 > amax else ah2)
+            k1 = k + 1
+            xlo[k1] = xl
+            xhi[k1] = xh
+            vlo[k1] = vl
+            vhi[k1] = vh
+        return ul, uh, xlo, xhi, vlo, vhi, ghi, glo
 
     def _interval_lists(self, v0: float, a0: float, ul: list[float],
                         uh: list[float]) -> tuple[list[float], ...]:
