@@ -163,6 +163,9 @@ class Simulation:
             self.links.append(link)
             self.out_links[s].append(link)
         self.link_index = {(lk.sender, lk.receiver): i for i, lk in enumerate(self.links)}
+        # per receiver: (in-neighbour, link index), in in-neighbour order (the tick's hot loop)
+        self._in_links = [[(j, self.link_index[(j, i)]) for j in self.in_nb[i]]
+                          for i in range(n)]
         self.tables = [PacketTable() for _ in range(n)]
 
         fresh = sc.prediction.fresh_age_s
@@ -271,17 +274,18 @@ class Simulation:
     def _tick(self, now_us: int, k: int, i: int) -> None:
         plant = self.plant
         x, v, a = plant.state[i].tolist()
-        table = self.tables[i]
+        latest = self.tables[i].latest
+        predictor, mode = self.predictor, self.modes[i]
+        rec_source, rec_aoi = self.rec_source[k], self.rec_aoi[k]
         beliefs = {}
-        for j in self.in_nb[i]:
-            pkt = table.latest.get(j)
+        for j, li in self._in_links[i]:
+            pkt = latest.get(j)
             if pkt is None:
                 continue
-            b = self.predictor.belief(pkt, now_us, self.modes[i])
+            b = predictor.belief(pkt, now_us, mode)
             beliefs[j] = b
-            li = self.link_index[(j, i)]
-            self.rec_source[k, li] = SOURCE_CODES[b.source]
-            self.rec_aoi[k, li] = (now_us - pkt.t_gen_us) / US_PER_S
+            rec_source[li] = SOURCE_CODES[b.source]
+            rec_aoi[li] = (now_us - pkt.t_gen_us) / US_PER_S
         obs = Observation(now_us / US_PER_S, i, x, v, a, float(self.u_prev[i]), beliefs)
         cmd = self.controllers[i].tick(obs)
         u = float(cmd.u_mps2)
@@ -297,7 +301,7 @@ class Simulation:
         plan[0, 1:] = cmd.plan_x_m
         plan[1, 1:] = cmd.plan_v_mps
         plan[2, 1:] = cmd.plan_a_mps2
-        self.plan_arrays[i] = tuple(_readonly(row) for row in plan)
+        self.plan_arrays[i] = (_readonly(plan[0]), _readonly(plan[1]), _readonly(plan[2]))
         if self.pred_rows is not None:
             self._record_predictions(now_us, k, i)
         rec = self.rec
@@ -309,11 +313,12 @@ class Simulation:
         rec["solved"][k, i] = cmd.solved
         info = cmd.info
         if info:
-            rec["nodes"][k, i] = info.get("nodes", 0.0)
-            rec["qp_solves"][k, i] = info.get("qp_solves", 0.0)
-            rec["node_limit"][k, i] = bool(info.get("node_limit", 0.0))
-            rec["events_active"][k, i] = bool(info.get("events_active", 0.0))
-            rec["solve_time_s"][k, i] = info.get("solve_time_s", 0.0)
+            get = info.get
+            rec["nodes"][k, i] = get("nodes", 0.0)
+            rec["qp_solves"][k, i] = get("qp_solves", 0.0)
+            rec["node_limit"][k, i] = bool(get("node_limit", 0.0))
+            rec["events_active"][k, i] = bool(get("events_active", 0.0))
+            rec["solve_time_s"][k, i] = get("solve_time_s", 0.0)
         if self.miqp_dump is not None and i > 0:
             self.miqp_dump.offer(i, k, self.controllers[i])
 
