@@ -1004,10 +1004,12 @@ class BranchAndBound:
 
     def _snap(self, lb: np.ndarray, ub: np.ndarray, idx: np.ndarray) -> bool:
         """Snap the bounds of event deviations inward onto the grid; False if empty."""
+        if idx.size == 0:
+            return True
         g = self._grid
-        k_lo = np.searchsorted(g, lb[idx] - 1e-9, side="left")
-        k_hi = np.searchsorted(g, ub[idx] + 1e-9, side="right") - 1
-        if (k_lo >= g.size).any() or (k_hi < 0).any() or (k_lo > k_hi).any():
+        k_lo = g.searchsorted(lb[idx] - 1e-9, side="left")
+        k_hi = g.searchsorted(ub[idx] + 1e-9, side="right") - 1
+        if k_lo.max() >= g.size or k_hi.min() < 0 or (k_lo > k_hi).any():
             return False
         lb[idx] = g[k_lo]
         ub[idx] = g[k_hi]
