@@ -20,8 +20,14 @@ CASES = (
     ("linear, 9-look-ahead, PER 0", {"controller.name": "linear", "topology.r": 9}),
     ("linear, 9-look-ahead, PER 0.6", {"controller.name": "linear", "topology.r": 9,
                                         "channel.per": 0.6}),
+    ("smpc, 1-look-ahead, PER 0", {"controller.name": "smpc", "topology.r": 1}),
+    ("smpc, 1-look-ahead, PER 0.6", {"controller.name": "smpc", "topology.r": 1,
+                                      "channel.per": 0.6}),
     ("smpc, 9-look-ahead, PER 0.6", {"controller.name": "smpc", "topology.r": 9,
                                       "channel.per": 0.6}),
+    ("smpc (DAQP nodes), 9-look-ahead, PER 0.6",
+     {"controller.name": "smpc", "topology.r": 9, "channel.per": 0.6,
+      "controller.smpc.node_solver": "daqp"}),
 )
 
 
