@@ -44,7 +44,8 @@ def _cmd_run(args) -> int:
     if args.dump_miqp:
         from .control.dump import MIQPDump
 
-        dump = MIQPDump(args.dump_miqp, every=args.dump_every, limit=args.dump_limit)
+        dump = MIQPDump(args.dump_miqp, every=args.dump_every, limit=args.dump_limit,
+                        events_only=args.dump_events_only)
     result = run(sc, miqp_dump=dump)
     out = Path(args.out)
     written = result.write(out)
@@ -145,6 +146,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="dump every K-th tick of each follower (default 10)")
     r.add_argument("--dump-limit", type=int, default=1000, metavar="M",
                    help="dump at most M instances (default 1000)")
+    r.add_argument("--dump-events-only", action="store_true",
+                   help="dump only ticks whose MIQP has the uncertain events active")
     r.set_defaults(func=_cmd_run)
 
     c = sub.add_parser("config", help="print the scenario as TOML with every key's unit, "
