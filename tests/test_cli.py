@@ -116,3 +116,18 @@ def test_dump_miqp_writes_checkable_instances(tmp_path, capsys):
         res = bnb.solve(m)
         assert res.status == "optimal"
         assert res.objective == pytest.approx(float(m.extras["objective"]), rel=1e-6, abs=1e-6)
+
+
+def test_dump_events_only(tmp_path, capsys):
+    import numpy as np
+
+    dump = tmp_path / "ev"
+    code, out, err = _run(["run", "--set", "duration_s=4", "--set", "channel.per=0.6",
+                           "--set", "topology.r=2", "--dump-miqp", str(dump), "--dump-every",
+                           "1", "--dump-events-only", "--out", str(tmp_path / "o")], capsys)
+    assert code == 0, err
+    files = sorted(dump.glob("*.npz"))
+    assert files
+    for f in files:
+        with np.load(f) as d:  # some one-hot group has more than one admissible cell
+            assert np.any(d["ub"][d["event_groups"]].sum(axis=1) > 1)

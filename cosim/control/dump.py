@@ -50,7 +50,7 @@ class MIQPDump:
         res = getattr(controller, "last_result", None)
         if mld is None or res is None or getattr(res, "x", None) is None:
             return
-        if self.events_only and not mld.tick().events_active:
+        if self.events_only and not mld.tick.events_active:
             return
         miqp = mld.export()
         x = mld.to_export(res.x)
