@@ -153,6 +153,20 @@ def main(argv=None) -> int:
         last = m[(m.metric == "eb_duration_s") & (m.vehicle.astype(str) == "9")]
         zero9 = last[last["topology.r"] == 9].value.eq(0).mean()
         zero1 = last[last["topology.r"] == 1].value.eq(0).mean()
+        if ts is not None:
+            win = ts[(ts.t_s >= 17.0) & (ts.t_s < 28.0) & (ts.vehicle > 0)]
+            eb_win = (win.groupby(["topology.r", "trial", "vehicle"]).eb.sum() * 0.1)
+            per_v = eb_win.groupby(["topology.r", "vehicle"]).mean().unstack("vehicle").round(2)
+            per_v.columns = [f"vehicle {c}" for c in per_v.columns]
+            last_w = eb_win.xs(9, level="vehicle")
+            lines += ["Mean EB per vehicle inside the paper's Fig. 6 window [17 s, 28 s) [s]:",
+                      ""] + _table(per_v.reset_index())
+            share = {r: float((last_w.xs(r, level="topology.r") == 0).mean())
+                     for r in (1, 9)}
+            lines += [f"Trials in which the last vehicle has no EB inside [17 s, 28 s): "
+                      f"{share[1]:.0%} (r = 1), {share[9]:.0%} (r = 9).", ""]
+            numbers.update({"fig5.win_last_zero_r1": share[1],
+                            "fig5.win_last_zero_r9": share[9]})
         lines += [f"Paired difference of the total EB, 9- minus 1-look-ahead: "
                   f"{_diff(d.iloc[0])} s over {int(d.pairs.iloc[0])} trials "
                   f"(relative {d.relative_change.iloc[0]:+.0%}); last vehicle: "
