@@ -7,8 +7,15 @@ import pytest
 
 from cosim import ConfigError
 from cosim.config import TopologyConfig
-from cosim.topology import (BUILDERS, catalogue, in_neighbors, load_topology,
-                            predecessor_following, r_look_ahead, validate)
+from cosim.topology import (
+    BUILDERS,
+    catalogue,
+    in_neighbors,
+    load_topology,
+    predecessor_following,
+    r_look_ahead,
+    validate,
+)
 
 
 @pytest.mark.parametrize("r", range(1, 10))

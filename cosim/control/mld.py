@@ -661,11 +661,8 @@ class FollowerMLD:
 
     def _prepare_hot_path(self) -> None:
         """Index helpers of :meth:`update` (slices and flat indices instead of fancy indexing)."""
-        N, Gn, nc = self.N, self.G, self.n_core
+        N = self.N
         m_all = self.qp.G.shape[0]
-        self._s_u = slice(0, N)
-        self._s_e = slice(N, N + Gn)
-        self._s_t = slice(nc, nc + Gn)
         self._s_de = slice(int(self.ide[0]), int(self.ide[-1]) + 1)
         self._s_dv = slice(int(self.idv[0]), int(self.idv[-1]) + 1)
         self._s_mu = slice(int(self._th_mu[0]), int(self._th_mu[-1]) + 1)
@@ -673,17 +670,6 @@ class FollowerMLD:
                                for i, (i0, iv) in self._th_nb.items())
         assert all(np.array_equal(np.arange(s.start, s.stop), a) for s, a in (
             (self._s_de, self.ide), (self._s_dv, self.idv), (self._s_mu, self._th_mu)))
-
-        def rows(kind: str) -> slice | np.ndarray:
-            r = self._row_slices[kind]
-            if r.size == 0:
-                return slice(0, 0)
-            step = int(r[1] - r[0]) if r.size > 1 else 1
-            if step > 0 and np.array_equal(r, np.arange(r[0], r[-1] + 1, step)):
-                return slice(int(r[0]), int(r[-1]) + 1, step)
-            return r  # pragma: no cover - every block is an arithmetic progression
-
-        self._r = {kind: rows(kind) for kind in self._row_slices}
 
         def flat(kind: str, cols: np.ndarray) -> np.ndarray:
             """Fortran-order flat indices of the pairs (row k of block ``kind``, cols[k])."""
@@ -1056,19 +1042,13 @@ class FollowerMLD:
         g = self._g_expr[0]
         return float(g.ct @ theta)
 
-    def _intervals(self, v0: float, a0: float, u_lo: np.ndarray,
-                   u_hi: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Interval bounds of the ego's x and v over k = 0..N on the feasible set, for inputs in
-        ``[u_lo, u_hi]`` (a clipped to its hard bounds; both speed bounds are soft)."""
-        return tuple(np.array(a) for a in self._interval_lists(
-            v0, a0, np.asarray(u_lo).tolist(), np.asarray(u_hi).tolist()))
-
     def _presolve_sweep(self, v0: float, a0: float, u_prev: float, dv0: int, de0: int,
                         xp: tuple[list[float], list[float]] | None,
                         presolve: bool) -> tuple[list[float], ...]:
         """The fixed point of the interval bounds, the modes they decide and the comfort-implied
         input bounds, in one forward sweep (monotone model: the same numbers as iterating
-        :meth:`_interval_lists` and the prefix rules of :meth:`update` until nothing changes).
+        :meth:`_interval_lists` and the prefix rules of :meth:`update` until nothing changes:
+        x(k), v(k) depend on the inputs before k - 1 only).
 
         Returns u_lo, u_hi (k = 0..N-1), x_lo, x_hi, v_lo, v_hi (k = 0..N) and the bounds
         ghi, glo of the EB-mode expression at k = 1..N-1 (None without the reference)."""
@@ -1140,7 +1120,9 @@ class FollowerMLD:
 
     def _interval_lists(self, v0: float, a0: float, ul: list[float],
                         uh: list[float]) -> tuple[list[float], ...]:
-        """:meth:`_intervals` on lists (x_lo, x_hi, v_lo, v_hi at k = 0..N)."""
+        """Interval bounds of the ego's x and v over k = 0..N on the feasible set, for inputs in
+        ``[ul, uh]`` (a clipped to its hard bounds; both speed bounds are soft): lists x_lo,
+        x_hi, v_lo, v_hi."""
         N, ts, tf, c1, amin, amax = self._iv_const
         xl = xh = 0.0
         vl = vh = float(v0)
