@@ -760,20 +760,26 @@ def _sq_dists(t: np.ndarray) -> np.ndarray:
 _INV_GUFUNC = getattr(getattr(np.linalg, "_umath_linalg", None), "inv", None)
 
 
-def _inv_stacked(k: np.ndarray) -> np.ndarray:
-    """Inverse of each matrix of a (B, n, n) stack; NaN for a singular one (never raises)."""
-    if _INV_GUFUNC is not None:
-        return _INV_GUFUNC(k, signature="d->d")
+def _stacked(gufunc, public, k: np.ndarray) -> np.ndarray:
+    """``public`` (a numpy.linalg function) on each matrix of a (B, n, n) stack through numpy's
+    raw gufunc when available; NaN for a matrix it cannot handle (never raises)."""
+    if gufunc is not None:
+        return gufunc(k, signature="d->d")
     try:
-        return np.linalg.inv(k)
+        return public(k)
     except np.linalg.LinAlgError:
         out = np.full_like(k, np.nan)
         for b in range(k.shape[0]):
             try:
-                out[b] = np.linalg.inv(k[b])
+                out[b] = public(k[b])
             except np.linalg.LinAlgError:
                 pass
         return out
+
+
+def _inv_stacked(k: np.ndarray) -> np.ndarray:
+    """Inverse of each matrix of a (B, n, n) stack; NaN for a singular one (never raises)."""
+    return _stacked(_INV_GUFUNC, np.linalg.inv, k)
 
 
 def _loo_batch(
@@ -1255,18 +1261,7 @@ _CHOL_GUFUNC = getattr(getattr(np.linalg, "_umath_linalg", None), "cholesky_lo",
 
 def _cholesky_stacked(k: np.ndarray) -> np.ndarray:
     """Lower Cholesky factor of each matrix of a stack; NaN where not positive definite."""
-    if _CHOL_GUFUNC is not None:
-        return _CHOL_GUFUNC(k, signature="d->d")
-    try:
-        return np.linalg.cholesky(k)
-    except np.linalg.LinAlgError:
-        out = np.full_like(k, np.nan)
-        for b in range(k.shape[0]):
-            try:
-                out[b] = np.linalg.cholesky(k[b])
-            except np.linalg.LinAlgError:
-                pass
-        return out
+    return _stacked(_CHOL_GUFUNC, np.linalg.cholesky, k)
 
 
 class GPFitter:

@@ -30,7 +30,7 @@ block              size    meaning
 =================  ======  ============================================================
 
 The ego's states are condensed (affine in ``u``); positions are ego-relative (the ego is at 0
-at k = 0). Decisions documented in ``docs/_parts/smpc.md``.
+at k = 0). Decisions documented in ``docs/smpc.md``.
 """
 
 from __future__ import annotations
