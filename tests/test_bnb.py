@@ -199,6 +199,51 @@ def test_agrees_with_scip_on_realistic_instances() -> None:
     assert compared >= 190, (compared, bounded)
 
 
+def _scip_file_job(path: str) -> dict:
+    return _scip_job(MIQP.load(path))
+
+
+@pytest.mark.skipif(not scip_available(), reason="pyscipopt not installed")
+def test_agrees_with_scip_on_dumped_real_instances(tmp_path) -> None:
+    """The MIQPs met in real closed-loop runs (PER 0.6, 1- and 9-look-ahead, through the
+    braking at 15-30 s), dumped with the solution the controller applied: that solution's
+    objective is SCIP's optimum to 1e-6 relative, and so is ``bnb.solve`` on the export."""
+    import cosim
+    from cosim.control.dump import MIQPDump
+
+    files: list[str] = []
+    for r in (1, 9):
+        folder = tmp_path / f"r{r}"
+        sc = cosim.Scenario().with_overrides({
+            "duration_s": 30.0, "channel.per": 0.6, "topology.r": r,
+            "output.timeseries": False, "output.packets": False})
+        cosim.run(sc, miqp_dump=MIQPDump(folder, every=10))
+        found = sorted(str(f) for f in folder.glob("*.npz"))
+        assert len(found) >= 200
+        pick = np.linspace(0, len(found) - 1, 110).round().astype(int)
+        files += [found[i] for i in pick]
+    miqps = [MIQP.load(f) for f in files]
+    with_events = sum(np.any(m.ub[m.extras["event_groups"]] > m.lb[m.extras["event_groups"]])
+                      for m in miqps)
+    assert with_events >= 100
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        scip = list(pool.map(_scip_file_job, files, chunksize=10))
+    compared = 0
+    for m, s in zip(miqps, scip, strict=True):
+        applied = float(m.extras["objective"])
+        assert applied == pytest.approx(m.objective(m.extras["x"]), rel=1e-12, abs=1e-9)
+        ours = bnb.solve(m)
+        assert ours.status == "optimal"
+        assert _rel(ours.objective, applied) < 1e-6
+        if s["status"] == "optimal":
+            assert _rel(applied, s["objective"]) < 1e-6, (applied, s["objective"])
+            compared += 1
+        else:  # SCIP's time limit: the applied optimum lies within SCIP's proven bounds
+            assert applied >= s["dual_bound"] - 1e-6 * max(1.0, abs(applied))
+            assert applied <= s["primal_bound"] + 1e-6 * max(1.0, abs(applied))
+    assert compared >= 200, compared
+
+
 def test_benchmark_smoke(tmp_path) -> None:
     """The benchmark runs on a saved instance directory and reports every solver it ran."""
     from cosim.bench.mpc import report_markdown, run_benchmark
