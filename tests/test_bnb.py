@@ -165,6 +165,23 @@ def test_result_fields_and_generic_miqp() -> None:
     assert r.nodes >= 1 and r.qp_solves >= r.nodes and r.time_s > 0.0
 
 
+def test_tiny_coefficient_row_on_a_binary_is_not_infeasible() -> None:
+    """A row with a tiny coefficient on a single binary and a row bound that is zero up to
+    rounding (a tight big-M at a mode threshold, met in a real PER 0, 3-look-ahead run):
+    8.6e-7 * z <= -3.6e-15 holds at z = 0 within the feasibility tolerance. Turned into a
+    bound without that tolerance it read z <= -4.1e-9, an empty integer range."""
+    # min (x - 1)^2 + z, z binary
+    P = np.diag([2.0, 0.0])
+    c = np.array([-2.0, 1.0])
+    G = np.array([[0.0, 8.63892356761653e-07], [1.0, 0.0]])
+    h = np.array([-3.552713678800501e-15, 5.0])
+    m = MIQP(P, c, np.zeros((0, 2)), np.zeros(0), G, h, np.array([-5.0, 0.0]),
+             np.array([5.0, 1.0]), np.array([1]))
+    r = bnb.solve(m)
+    assert r.status == "optimal"
+    assert np.allclose(r.x, [1.0, 0.0], atol=1e-7)
+
+
 def _scip_job(miqp: MIQP) -> dict:
     return scip_solve(miqp, gap=1e-7, feastol=1e-6, time_limit_s=5.0,
                       settings={"presolving/maxrounds": 0})

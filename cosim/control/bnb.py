@@ -740,7 +740,7 @@ class _Reduced:
 
     __slots__ = ("free", "fix", "rows", "brows", "bvar", "erows", "search", "prob",
                  "p_idx", "pf_idx", "g_idx", "bcoef_idx", "rint", "rev_e", "border", "buniq",
-                 "bstart", "p_out", "g_out")
+                 "bstart", "p_out", "g_out", "bint_tol", "bint_any")
 
     def __init__(self, full: NodeProblem, free: np.ndarray, fix: np.ndarray, rows: np.ndarray,
                  brows: np.ndarray, bvar: np.ndarray, erows: np.ndarray, opts: dict):
@@ -753,6 +753,13 @@ class _Reduced:
         self.pf_idx = (fix[None, :] * n + free[:, None]).ravel(order="F")
         self.g_idx = (free[None, :] * m + rows[:, None]).ravel(order="F")
         self.bcoef_idx = free[bvar] * m + brows
+        # integer bound rows keep their row-space feasibility tolerance when they become bounds:
+        # a tiny coefficient (a tight big-M near a mode threshold) would otherwise turn rounding
+        # noise of the row bound into an empty integer range
+        is_int = np.zeros(n, dtype=bool)
+        is_int[np.asarray(full.integer, dtype=np.int64)] = True
+        self.bint_tol = np.where(is_int[free[bvar]], opts["feas_tol"], 0.0)
+        self.bint_any = bool(self.bint_tol.any())
         # bound rows grouped by their variable (for a grouped max / min per tick)
         self.border = np.argsort(bvar, kind="stable")
         sb = bvar[self.border]
@@ -968,9 +975,13 @@ class BranchAndBound:
         if brows.size:
             coef = Gf.take(red.bcoef_idx)
             offb = off[brows]
+            hl_b, hu_b = p.hl[brows], p.hu[brows]
             with np.errstate(invalid="ignore"):
-                lo = (p.hl[brows] - offb) / coef
-                hi = (p.hu[brows] - offb) / coef
+                if red.bint_any:
+                    hl_b = hl_b - red.bint_tol * (1.0 + np.abs(hl_b))
+                    hu_b = hu_b + red.bint_tol * (1.0 + np.abs(hu_b))
+                lo = (hl_b - offb) / coef
+                hi = (hu_b - offb) / coef
             neg = coef < 0.0
             lo2 = np.where(neg, hi, lo)
             hi2 = np.where(neg, lo, hi)
