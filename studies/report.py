@@ -214,6 +214,22 @@ def main(argv=None) -> int:
                             "fig7.eb_r1_06": float(r["mean_topology.r=1"]),
                             "fig7.eb_r9_06": float(r["mean_topology.r=9"])})
         numbers["fig7.runs"] = int(m.run_id.nunique())
+        tot = m[m.vehicle.astype(str) == "all"]
+        health = []
+        for k in ("unsolved_ticks", "node_limit_ticks", "gp_fit_failures"):
+            v = tot[tot.metric == k].value
+            numbers[f"fig7.{k}"] = float(v.sum())
+            health.append(f"{k} {v.sum():g} in total, in {int((v > 0).sum())} of {len(v)} runs")
+        lines += ["Solver and fit health over the study: " + "; ".join(health) + ".", ""]
+        runs = _read(f, "runs.csv")
+        if runs is not None and "wall_time_s" in runs:
+            w = runs.wall_time_s
+            numbers.update({"fig7.run_wall_median_s": float(w.median()),
+                            "fig7.run_wall_p95_s": float(w.quantile(0.95)),
+                            "fig7.run_wall_sum_s": float(w.sum())})
+            lines += [f"Per-run wall time: median {w.median():.2f} s, p95 "
+                      f"{w.quantile(0.95):.2f} s, sum {w.sum() / 60:.1f} min (one worker each).",
+                      ""]
     else:
         missing.append("paper_fig7_eb")
 
