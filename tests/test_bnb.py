@@ -183,8 +183,10 @@ def test_tiny_coefficient_row_on_a_binary_is_not_infeasible() -> None:
 
 
 def _scip_job(miqp: MIQP) -> dict:
-    return scip_solve(miqp, gap=1e-7, feastol=1e-6, time_limit_s=5.0,
-                      settings={"presolving/maxrounds": 0})
+    # SCIP stops on a node limit, not a wall-clock limit, so which instances it proves optimal
+    # does not depend on the machine's load (the time limit is only a safety net)
+    return scip_solve(miqp, gap=1e-7, feastol=1e-6, time_limit_s=600.0,
+                      settings={"presolving/maxrounds": 0, "limits/nodes": 5000})
 
 
 @pytest.mark.skipif(not scip_available(), reason="pyscipopt not installed")
@@ -209,7 +211,7 @@ def test_agrees_with_scip_on_realistic_instances() -> None:
             worst = max(worst, d)
             assert d < 1e-6, (f, s["objective"])
             compared += 1
-        else:  # SCIP's time limit: our optimum must lie within its proven bounds
+        else:  # SCIP's node limit: our optimum must lie within its proven bounds
             assert f >= s["dual_bound"] - 1e-6 * max(1.0, abs(f))
             assert f <= s["primal_bound"] + 1e-6 * max(1.0, abs(f))
             bounded += 1
@@ -255,7 +257,7 @@ def test_agrees_with_scip_on_dumped_real_instances(tmp_path) -> None:
         if s["status"] == "optimal":
             assert _rel(applied, s["objective"]) < 1e-6, (applied, s["objective"])
             compared += 1
-        else:  # SCIP's time limit: the applied optimum lies within SCIP's proven bounds
+        else:  # SCIP's node limit: the applied optimum lies within SCIP's proven bounds
             assert applied >= s["dual_bound"] - 1e-6 * max(1.0, abs(applied))
             assert applied <= s["primal_bound"] + 1e-6 * max(1.0, abs(applied))
     assert compared >= 200, compared

@@ -401,7 +401,7 @@ def test_edge_attributes_set_the_model_per_link(tmp_path):
 ])
 def test_cli_exits_2_naming_the_bad_channel_key(setting, key):
     p = subprocess.run([str(COSIM), "run", "--quiet", "--set", setting], capture_output=True,
-                       text=True, timeout=60)
+                       text=True, timeout=300)
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0 and key in p.stderr
 

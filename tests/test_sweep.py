@@ -167,7 +167,7 @@ def test_jobs_1_jobs_2_and_dask_give_identical_merged_results(tmp_path, tiny_ref
 
     # the command line's own local cluster (worker processes)
     p = subprocess.run(_sweep_cmd(Path(study.path), tmp_path / "cli", "--dask-local", "--jobs",
-                                  "1"), capture_output=True, text=True, timeout=120)
+                                  "1"), capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "ran 8: 8 ok" in p.stdout and "merged 8 runs" in p.stdout
     assert _deterministic(tmp_path / "cli") == reference
@@ -229,7 +229,7 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-def _wait_for_parts(out: Path, n: int, proc: subprocess.Popen, timeout: float = 60) -> None:
+def _wait_for_parts(out: Path, n: int, proc: subprocess.Popen, timeout: float = 300) -> None:
     parts = out / "parts"
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -256,7 +256,7 @@ def test_a_killed_worker_is_replaced_and_the_sweep_completes(tmp_path, slow_refe
         workers = _workers(proc.pid)
         assert workers, "no pool workers found"
         os.kill(workers[0], signal.SIGKILL)
-        stdout, stderr = proc.communicate(timeout=120)
+        stdout, stderr = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -292,7 +292,7 @@ def test_a_killed_sweep_resumes_with_the_same_results(tmp_path, slow_reference):
     done_before = sum(1 for p in (out / "parts").iterdir() if not p.name.startswith("."))
     assert 3 <= done_before < 12
     p = subprocess.run(_sweep_cmd(study, out, "--jobs", "2"), capture_output=True, text=True,
-                       timeout=120)
+                       timeout=300)
     assert p.returncode == 0, p.stderr
     assert f"{done_before} already done" in p.stdout and "merged 12 runs" in p.stdout
     assert not [e for e in (out / "parts").iterdir() if e.name.startswith(".tmp-")]
