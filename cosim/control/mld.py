@@ -1103,6 +1103,8 @@ class FollowerMLD:
                     ul[k] = pl
                 else:
                     pl = umin
+            # the interval step of _interval_lists (monotone case), inlined on purpose: this
+            # loop runs every tick and a per-step call costs more than the step; keep in sync
             xl += ts * vl
             xh += ts * vh
             # the speed bounds are soft (slack s_v): no clipping
@@ -1132,7 +1134,7 @@ class FollowerMLD:
         vlo = [vl] * (N + 1)
         vhi = [vh] * (N + 1)
         swap = c1 < 0.0
-        for k in range(N):
+        for k in range(N):  # the same step is inlined in _presolve_sweep: keep in sync
             xl += ts * vl
             xh += ts * vh
             # the speed bounds are soft (slack s_v): no clipping
