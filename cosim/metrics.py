@@ -109,6 +109,12 @@ class RunData:
         return self.trace.eb & self.before_collision
 
     @functools.cached_property
+    def eb_safe_stop(self) -> np.ndarray:
+        """(K, n) bool: the counted EB ticks (:attr:`eb`) the safe-stopping check entered."""
+        stop = self.trace.eb_safe_stop
+        return self.eb & stop if stop is not None else np.zeros_like(self.eb)
+
+    @functools.cached_property
     def jerk_mps3(self) -> tuple[np.ndarray, np.ndarray]:
         """Per vehicle: the maximum |jerk| and the RMS jerk (see the module docstring)."""
         tr = self.trace
@@ -409,6 +415,10 @@ def _metrics() -> tuple[Metric, ...]:
                "platoon: the largest",
                _follower(_max_drac), lambda d: _max_defined(_per_follower(_max_drac)(d)),
                "safety"),
+        Metric("eb_safe_stop_s", "s", "the part of eb_duration_s whose EB mode the "
+               "safe-stopping check entered (controller.smpc.safe_stop; the rest: the gap "
+               "threshold)", lambda d, i: d.ts * d.eb_safe_stop[:, i].sum(),
+               lambda d: d.ts * d.eb_safe_stop[:, F].sum(), "safety"),
         Metric("ended_at_s", "s", "when the run ended: the first collision with "
                "collision.action = \"end\", else the duration (metrics cover [0, this))",
                None, lambda d: tr(d).ended_at_s, "safety"),

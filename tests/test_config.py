@@ -167,8 +167,9 @@ def test_registry_sections_resolve_to_the_same_json_as_before_the_registries():
     expected = {
         "channel": "075900aebfd7d5aa4f911e88a15ab9c8f6cba9a10ba9a46f56baa4433f3226de",
         # controller: re-pinned when issue 11 added the SMPC's safety keys (gap_constraint,
-        # terminal_safety, terminal_margin_m, hop_decay, eb_hold_below_guard)
-        "controller": "4eaa3ce33a2aa30b85a2709fe34902f2316d8aa9c48a6a780c59c4bb81e6e7a7",
+        # terminal_safety, terminal_margin_m, hop_decay, eb_hold_below_guard), and again for
+        # the safe-stopping check (safe_stop, safe_stop_margin_m)
+        "controller": "835679da11a1af31a4c9b0b452a953cd97d4c32ea69237d6c1600cf35662b9cf",
         "topology": "dadb0473b01d584bd86eab6162a584efc3037106c42dc3ca0eaa08d575622317",
         "collision": "d659fe791f925a577cc08b73982a2fea58f08c6738ac7abd896478a254efb5a4",
         "output": "3134147f4d1665ed447e4403b77020d7afb8a0cb4860768f274d68ccd88c9149",

@@ -38,7 +38,7 @@ def test_the_safety_metrics_come_after_every_core_metric_and_change_no_core_row(
     assert groups == sorted(groups, key=METRIC_GROUPS.index)
     assert {m.name for m in METRICS.values() if m.group == "safety"} == {
         "first_collision_s", "impact_speed_mps", "min_ttc_s", "ttc_exposure_s",
-        "max_drac_mps2", "ended_at_s"}
+        "max_drac_mps2", "eb_safe_stop_s", "ended_at_s"}
     r = paper_linear_run
     assert r.scenario.output.safety_metrics  # the default
     core_only = compute_metrics(r.trace,

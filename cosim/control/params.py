@@ -74,6 +74,12 @@ class SMPCConfig(Section):
                                      unit="m", ge=0.0, le=50.0)
     hop_decay: float = param(0.5, "in-neighbour i's c_d, c_v scaled by this^(|n - i| - 1) "
                              "(1 = equal weights)", gt=0.0, le=1.0)
+    safe_stop: bool = param(True, "safe-stopping check at k = 0: u(0) capped so that the ego, "
+                            "braking at its limit from the next tick, stops behind its "
+                            "immediate predecessor braking at its limit from now; EB mode when "
+                            "no input in the comfort band meets the cap (docs/smpc.md)")
+    safe_stop_margin_m: float = param(0.5, "gap left after both stop (safe_stop only)",
+                                      unit="m", ge=0.0, le=50.0)
     eb_hold_below_guard: bool = param(True, "EB mode below the moving guard (v <= 2 |a_min| "
                                       "t_s) forbids accelerating: u(k) <= 0")
     node_limit: int = param(5000, "branch-and-bound node limit per tick (best incumbent "

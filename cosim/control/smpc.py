@@ -126,6 +126,7 @@ class SMPCController:
             "status": STATUS_CODES.get(status, 4.0),
             "node_limit": 1.0 if status == "node_limit" else 0.0,
             "events_active": events,
+            "eb_safe_stop": float(eb and td.eb_safe_stop),
         }
         if status == "node_limit":
             self.node_limit_hits += 1
@@ -185,7 +186,8 @@ def mld_params(scenario: Any) -> MLDParams:
         event_grid_span_sigma=sm.event_grid_span_sigma, gap_constraint=sm.gap_constraint,
         terminal_safety=sm.terminal_safety, terminal_margin_m=sm.terminal_margin_m,
         hop_decay=sm.hop_decay, eb_hold_below_guard=sm.eb_hold_below_guard,
-        leader_input_min_mps2=leader_input_min_mps2(scenario))
+        leader_input_min_mps2=leader_input_min_mps2(scenario), safe_stop=sm.safe_stop,
+        safe_stop_margin_m=sm.safe_stop_margin_m)
 
 
 def make_smpc(scenario: Any, vehicle: int, in_neighbors: tuple[int, ...]) -> SMPCController:

@@ -82,6 +82,7 @@ class RunTrace:
     predictions: list | None = None
     sensed_gap_m: np.ndarray | None = None           # (K, n) range-sensor gap, NaN = none
     sensed_range_rate_mps: np.ndarray | None = None  # (K, n)
+    eb_safe_stop: np.ndarray | None = None  # (K, n) bool: EB entered by the safe-stop check
 
 
 def packet_array(rows: list[tuple[int, int, int, int, int]]) -> np.ndarray:
@@ -116,6 +117,7 @@ class Recorder:
         self.solve_time_s = z()
         self.sensed_gap_m = np.full((k, n), np.nan)
         self.sensed_range_rate_mps = np.full((k, n), np.nan)
+        self.eb_safe_stop = z(bool)
         self.source = np.zeros((k, len(self.links)), dtype=np.int8)
         self.aoi_s = np.full((k, len(self.links)), np.nan)
         self.packet_rows: list[tuple[int, int, int, int, int]] = []
@@ -149,6 +151,7 @@ class Recorder:
             self.node_limit[k, i] = bool(get("node_limit", 0.0))
             self.events_active[k, i] = bool(get("events_active", 0.0))
             self.solve_time_s[k, i] = get("solve_time_s", 0.0)
+            self.eb_safe_stop[k, i] = bool(get("eb_safe_stop", 0.0))
 
     def packet(self, t_send_us: int, sender: int, receiver: int, seq: int,
                latency_us: int | None) -> None:
@@ -187,4 +190,5 @@ class Recorder:
             end_cause=end_cause, gp_fits=gp_fits, gp_failures=gp_failures,
             wall_time_s=wall_time_s, events=events, predictions=self.prediction_rows,
             sensed_gap_m=cut(self.sensed_gap_m),
-            sensed_range_rate_mps=cut(self.sensed_range_rate_mps))
+            sensed_range_rate_mps=cut(self.sensed_range_rate_mps),
+            eb_safe_stop=cut(self.eb_safe_stop))

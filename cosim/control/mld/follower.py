@@ -27,7 +27,7 @@ from .presolve import (
     presolve_sweep,
 )
 from .rows import constraint_rows, node_problem
-from .safety import ChanceBound, derived_slack_linear_weight, stop_secant
+from .safety import ChanceBound, derived_slack_linear_weight, safe_stop_cap, stop_secant
 
 __all__ = ["FollowerMLD"]
 
@@ -145,22 +145,25 @@ class FollowerMLD:
         self._chance_bound = (ChanceBound(self.grid, self.neg_log_p, self.budget, N,
                                           prm.step_s) if self._chance else None)
         self._ref_std_N = 0.0
+        self._b_ego = -prm.input_min_mps2
+        # the immediate predecessor's braking limit (the leader's for vehicle 1)
+        self._b_pred = -(prm.leader_input_min_mps2 if self.vehicle == 1
+                         else prm.input_min_mps2)
+        self._span = float(self.grid[-1])
+        self._safe_stop = bool(prm.safe_stop)
+        self._ts_umin = prm.step_s * prm.input_min_mps2
+        self._umin = prm.input_min_mps2
         if not self._terminal:
             return
         # w = v(N) + (a(N) + b) / f: the ego's stopping distance is at most max(w, 0)^2 / (2 b)
         _, ev, ea = ego
         f = prm.driveline_bandwidth_per_s
-        self._b_ego = -prm.input_min_mps2
-        # the immediate predecessor's braking limit (the leader's for vehicle 1)
-        self._b_pred = -(prm.leader_input_min_mps2 if self.vehicle == 1
-                         else prm.input_min_mps2)
         self._f = f
         self._cw_u = ev[N].cu + ea[N].cu / f
         self._cw_u_list = self._cw_u.tolist()
         self._cw_t = ev[N].ct + ea[N].ct / f
         self._r_term = int(self._row_slices["terminal"][0])
         self._Lterm_u = self._L[self._r_term, :N].copy()
-        self._span = float(self.grid[-1])
 
     def _layout_variables(self, lay: Layout) -> None:
         """The index layout (kept as attributes: the hot path and the views read them)."""
@@ -270,9 +273,18 @@ class FollowerMLD:
         self._event_bounds(lb, ub, events_active)
         dv0 = 1 if v_mps > self._vthr else 0
         de0 = (1 if self._g0(self._theta) <= 0.0 else 0) if ref_active else 0
+        cap, eb_stop = _INF, False
+        if self._safe_stop:
+            cap = self._safe_stop_cap(v_mps, a_mps2, x_m, beliefs)
+            # no input of the comfort band keeps the check: EB mode (the limit) at k = 0
+            lo = u_prev_mps2 + self._ts_umin
+            if de0 == 0 and cap < (lo if lo > self._umin else self._umin):
+                de0, eb_stop = 1, True
         u_lo, u_hi, x_lo, x_hi, v_lo, v_hi, ghi, glo, vl, vh = self._presolve(
             v_mps, a_mps2, u_prev_mps2, dv0, de0, ref_active, presolve, lb, ub, lt, Ls)
         N = self.N
+        if cap < u_hi[0]:
+            u_hi[0] = cap if cap > u_lo[0] else u_lo[0]
         ub[0:N] = u_hi
         lb[0:N] = u_lo
         gv = self._mode_rows(vl, vh, ghi, glo, dv0, de0, ref_active, presolve, hl, hu, lb, ub,
@@ -298,8 +310,22 @@ class FollowerMLD:
         self._tick = TickData(v0_mps=float(v_mps), a0_mps2=float(a_mps2),
                               u_prev_mps2=float(u_prev_mps2), ref_active=ref_active,
                               events_active=events_active, delta_e0=int(de0),
-                              delta_v0=int(dv0))
+                              delta_v0=int(dv0), eb_safe_stop=eb_stop, u_cap_mps2=float(cap))
         return self._tick
+
+    def _safe_stop_cap(self, v_mps: float, a_mps2: float, x_m: float,
+                       beliefs: dict[int, Belief] | None) -> float:
+        """The safe-stopping check's cap on u(0) from the immediate predecessor's belief at
+        k = 0 (its speed's lower bound: mean - span std); ``inf`` without that belief."""
+        b = beliefs.get(self.vehicle - 1) if beliefs else None
+        if b is None or b.source == "none":
+            return _INF
+        prm = self.params
+        vp = float(b.v_mps[0]) - self._span * float(b.v_std_mps[0])
+        return safe_stop_cap(float(b.x_m[0]) - x_m - prm.length_m, v_mps, a_mps2,
+                             vp if vp > 0.0 else 0.0, self._b_ego, self._b_pred,
+                             prm.driveline_bandwidth_per_s, prm.step_s,
+                             prm.safe_stop_margin_m)
 
     def _write_theta(self, v_mps: float, a_mps2: float, u_prev_mps2: float, x_m: float,
                      beliefs: dict[int, Belief]) -> tuple[bool, bool]:

@@ -64,7 +64,16 @@ class MLDParams:
         In EB mode the input may not accelerate (u(k) <= 0), also below the moving guard.
     leader_input_min_mps2 : float
         The leader's braking limit (m/s^2): the predecessor's limit in vehicle 1's terminal
-        row (the other followers' predecessors brake at ``input_min_mps2``).
+        row and safe-stopping check (the other followers' predecessors brake at
+        ``input_min_mps2``).
+    safe_stop : bool
+        The safe-stopping check at k = 0 (:func:`cosim.control.mld.safety.safe_stop_cap`):
+        u(0) is capped so that, holding it for one period and braking at the limit after,
+        the ego still stops behind where its immediate predecessor, braking at its limit from
+        its state now, would stop; when no input inside the comfort band meets the cap, the
+        ego enters EB mode at k = 0 (a departure from the paper's DHSA, docs/smpc.md).
+    safe_stop_margin_m : float
+        Gap the safe-stopping check leaves after both vehicles stop (m).
     """
 
     horizon_steps: int = 7
@@ -97,6 +106,8 @@ class MLDParams:
     hop_decay: float = 1.0
     eb_hold_below_guard: bool = False
     leader_input_min_mps2: float = -4.0
+    safe_stop: bool = False
+    safe_stop_margin_m: float = 0.5
 
     def __post_init__(self) -> None:
         if self.horizon_steps < 1:
@@ -115,6 +126,8 @@ class MLDParams:
             raise ValueError("hop_decay must be > 0")
         if self.terminal_margin_m < 0.0 or self.leader_input_min_mps2 >= 0.0:
             raise ValueError("terminal_margin_m must be >= 0 and leader_input_min_mps2 < 0")
+        if self.safe_stop_margin_m < 0.0:
+            raise ValueError("safe_stop_margin_m must be >= 0")
 
     @property
     def moving_speed_mps(self) -> float:
@@ -163,6 +176,10 @@ class TickData:
         The uncontrollable events are active (reference belief uncertain).
     delta_e0, delta_v0 : int
         Presolved modes at k = 0.
+    eb_safe_stop : bool
+        EB mode at k = 0 was entered by the safe-stopping check (not the gap threshold).
+    u_cap_mps2 : float
+        The safe-stopping check's cap on u(0) (``inf``: no check this tick).
     """
 
     v0_mps: float
@@ -172,3 +189,5 @@ class TickData:
     events_active: bool
     delta_e0: int
     delta_v0: int
+    eb_safe_stop: bool = False
+    u_cap_mps2: float = float("inf")

@@ -13,7 +13,9 @@ where they are not rigorous) are in ``docs/smpc.md``, "Safety options".
   chance set ``sum_j phi(e_j) <= budget`` (``phi`` the piecewise-linear ``-ln p`` of the grid):
   a fractional knapsack over the grid increments, solved exactly by a greedy;
 * :func:`stop_secant` (``terminal_safety``): a line above the ego's stopping distance
-  ``max(w, 0)^2 / (2 b)`` on the interval of ``w``.
+  ``max(w, 0)^2 / (2 b)`` on the interval of ``w``;
+* :func:`safe_stop_cap` (``safe_stop``): the largest u(0) after which braking at the limit
+  still stops the ego behind its immediate predecessor braking at its limit from now.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ import numpy as np
 from ...vehicle import euler_condensed
 from .params import MLDParams
 
-__all__ = ["derived_slack_linear_weight", "ChanceBound", "stop_secant", "stop_distance_m"]
+__all__ = ["derived_slack_linear_weight", "ChanceBound", "stop_secant", "stop_distance_m",
+           "safe_stop_cap"]
 
 _SENS_ZERO = 1e-12
 """A row whose sensitivity to u(0) is below this does not depend on u(0) (a constant row)."""
@@ -209,3 +212,51 @@ def stop_secant(w_lo: float, w_hi: float, brake_mps2: float) -> tuple[float, flo
         return 0.0, h_hi
     alpha = (h_hi - h_lo) / (w_hi - w_lo)
     return alpha, h_lo - alpha * w_lo
+
+
+def safe_stop_cap(gap_m: float, v_mps: float, a_mps2: float, v_pred_mps: float,
+                  brake_mps2: float, brake_pred_mps2: float, f_per_s: float, step_s: float,
+                  margin_m: float) -> float:
+    """The largest u(0) that keeps the ego able to stop behind its immediate predecessor.
+
+    The ego holds u(0) for one period ``t_s`` and then brakes at ``-b`` (its limit, the EB
+    input); the predecessor brakes at its limit ``-b_p`` from now. With the driveline lag
+    a' = f (u - a) (the exact plant, in continuous time) the ego's speed stays below
+    ``W - b t`` with ``W = v + max(a + b, 0) / f + (u(0) + b) t_s`` (the lag passes on the
+    integral of the input's excess over ``-b``, ``(u(0) + b) t_s``, and the decay of the
+    present acceleration's excess, at most ``(a + b) / f``), so it stops within
+    ``W^2 / (2 b)``; the predecessor cannot decelerate harder than ``b_p``, so it stops no
+    closer than ``v_p^2 / (2 b_p)`` ahead of where it is. The check
+    ``gap + v_p^2 / (2 b_p) - W^2 / (2 b) >= margin`` weakens as u(0) grows: it holds
+    exactly for u(0) <= the returned cap.
+
+    Parameters
+    ----------
+    gap_m : float
+        The gap to the immediate predecessor now (bumper to bumper, m).
+    v_mps, a_mps2 : float
+        The ego's speed and acceleration now.
+    v_pred_mps : float
+        The predecessor's speed now (a lower bound of it, >= 0).
+    brake_mps2, brake_pred_mps2 : float
+        The ego's and the predecessor's braking limits ``b``, ``b_p`` (> 0).
+    f_per_s, step_s : float
+        The driveline bandwidth and the control period.
+    margin_m : float
+        The gap left after both stop.
+
+    Returns
+    -------
+    float
+        The cap (m/s^2); below ``-b`` (``-inf`` when even the gap and the predecessor's
+        stopping distance do not cover the margin): no input keeps the check, braking at the
+        limit is the best left.
+    """
+    b = brake_mps2
+    room = gap_m + v_pred_mps * v_pred_mps / (2.0 * brake_pred_mps2) - margin_m
+    if room < 0.0:
+        return -np.inf
+    w_max = (2.0 * b * room) ** 0.5
+    excess = a_mps2 + b
+    w_now = v_mps + (excess / f_per_s if excess > 0.0 else 0.0)
+    return -b + (w_max - w_now) / step_s

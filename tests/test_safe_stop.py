@@ -1,0 +1,177 @@
+"""The safe-stopping check at k = 0 (``controller.smpc.safe_stop``): the cap on u(0), the EB
+entry it drives, and the run it makes collision-free."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from cosim.control.base import Belief
+from cosim.control.mld import FollowerMLD, MLDParams
+from cosim.control.mld.safety import safe_stop_cap
+from cosim.solvers import BranchAndBound
+from cosim.vehicle import exact_discretisation
+
+PRM = MLDParams(safe_stop=True)
+N, TS, F, B = PRM.horizon_steps, PRM.step_s, PRM.driveline_bandwidth_per_s, 4.0
+
+
+def _belief(sender: int, x0: float, v) -> Belief:
+    v = np.asarray(v, dtype=float)
+    x = x0 + TS * np.r_[0.0, np.cumsum(v[:-1])]
+    return Belief.create(sender, "plan", 0.1, x, v, np.zeros(N + 1), np.zeros(N + 1))
+
+
+def _stop_position(x: float, v: float, a: float, inputs, h_s: float = 1e-3) -> float:
+    """Where the exact plant (a' = f (u - a), v >= 0) comes to rest under ``inputs(t)``."""
+    phi, gam = exact_discretisation(F, h_s)
+    s = np.array([x, v, a])
+    t = 0.0
+    while s[1] > 0.0 or t == 0.0:
+        s = phi @ s + gam * inputs(t)
+        t += h_s
+        if s[1] < 0.0:
+            s[1] = 0.0
+            break
+    return float(s[0])
+
+
+def test_cap_keeps_the_exact_plant_behind_a_predecessor_braking_at_its_limit() -> None:
+    """Holding u(0) = cap for one period and braking at the limit after, the exact plant stops
+    at least the margin behind the predecessor braking at its limit from now (whatever its
+    acceleration now, >= -b_p), and the bound is tight to within centimetres to decimetres."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(40):
+        v = float(rng.uniform(0.0, 30.0))
+        a = float(rng.uniform(-4.0, 3.0))
+        vp = max(v + float(rng.uniform(-6.0, 3.0)), 0.0)
+        bp = float(rng.choice([3.8, 4.0]))
+        # the gap at which a drawn input is the cap
+        u_star = float(rng.uniform(-B, 3.0))
+        w = v + max(a + B, 0.0) / F + (u_star + B) * TS
+        gap = w * w / (2.0 * B) - vp * vp / (2.0 * bp) + 0.5
+        if gap < 0.3:
+            continue
+        cap = safe_stop_cap(gap, v, a, vp, B, bp, F, TS, 0.5)
+        assert cap == pytest.approx(u_star, abs=1e-9)
+        checked += 1
+        ego = _stop_position(0.0, v, a, lambda t, c=cap: c if t < TS else -B)
+        ap = float(rng.uniform(-bp, 3.0))
+        pred = _stop_position(gap + PRM.length_m, vp, ap, lambda t, bp=bp: -bp)
+        left = pred - PRM.length_m - ego
+        assert left >= 0.5 - 1e-6
+        # the worst predecessor (already braking at its limit) leaves little over the margin
+        worst = _stop_position(gap + PRM.length_m, vp, -bp, lambda t, bp=bp: -bp)
+        assert worst - PRM.length_m - ego <= 0.5 + 0.02 * v + 0.3
+    assert checked >= 15
+    # no room at all: -inf; cruising at the desired gap: far above the input bound
+    assert safe_stop_cap(0.2, 10.0, 0.0, 5.0, B, 4.0, F, TS, 0.5) < -B
+    assert safe_stop_cap(0.4, 0.0, 0.0, 0.0, B, 4.0, F, TS, 0.5) == -np.inf
+    assert safe_stop_cap(0.6 * 20.0 + 2.0, 20.0, 0.0, 20.0, B, 4.0, F, TS, 0.5) > 3.0
+
+
+def test_check_enters_eb_before_the_gap_threshold() -> None:
+    """10 m/s, accelerating at +3 m/s^2, 1 m beyond the desired gap (no EB by the threshold)
+    behind a predecessor 3 m/s slower braking at its limit: the comfort band (u >= 2.6)
+    cannot keep the check, so the ego brakes at the limit now; without the check it may only
+    ramp down."""
+    v0, x0 = 10.0, 100.0
+    gap = PRM.headway_s * v0 + PRM.standstill_m + 1.0
+    b = _belief(0, x0 + PRM.length_m + gap, np.maximum(7.0 - 4.0 * TS * np.arange(N + 1), 0.0))
+    u0 = {}
+    for on in (False, True):
+        mld = FollowerMLD(1, (0,), MLDParams(safe_stop=on, leader_input_min_mps2=-4.0))
+        td = mld.update(v0, 3.0, 3.0, x0, {0: b})
+        res = BranchAndBound(mld.qp).solve()
+        assert res.status == "optimal"
+        u0[on] = float(res.x[mld.iu[0]])
+        assert td.eb_safe_stop is on and td.delta_e0 == int(on)
+        assert bool(np.isfinite(td.u_cap_mps2)) is on
+    assert u0[False] >= 2.6 - 1e-7
+    assert u0[True] == pytest.approx(-4.0, abs=1e-7)
+
+
+def test_cap_binds_inside_the_comfort_band_and_only_adds_eb() -> None:
+    """Random following cases (gap error -0.4..+2 m, the predecessor 5 m/s slower to 2 m/s
+    faster, cruising or braking): the optimum's u(0) never exceeds the cap (or the comfort band's lower end);
+    the check enters EB only where no input of the comfort band meets the cap, and never
+    leaves an EB the threshold set."""
+    rng = np.random.default_rng(8)
+    binding = entered = 0
+    off_prm = MLDParams(leader_input_min_mps2=-3.8)
+    on_prm = MLDParams(safe_stop=True, leader_input_min_mps2=-3.8)
+    for _ in range(80):
+        v0 = float(rng.uniform(1.0, 27.0))
+        a0 = float(rng.uniform(-2.0, 3.0))
+        u_prev = float(np.clip(a0 + rng.normal(0.0, 0.3), -4.0, 3.0))
+        gap = PRM.headway_s * v0 + PRM.standstill_m + float(rng.uniform(-0.4, 2.0))
+        vp = max(v0 + float(rng.uniform(-5.0, 2.0)), 0.0)
+        decel = float(rng.choice([0.0, -2.0, -3.8]))
+        b = _belief(0, 100.0 + PRM.length_m + gap,
+                    np.maximum(vp + decel * TS * np.arange(N + 1), 0.0))
+        mld, off = FollowerMLD(1, (0,), on_prm), FollowerMLD(1, (0,), off_prm)
+        td = mld.update(v0, a0, u_prev, 100.0, {0: b})
+        td_off = off.update(v0, a0, u_prev, 100.0, {0: b})
+        res, res_off = BranchAndBound(mld.qp).solve(), BranchAndBound(off.qp).solve()
+        assert res.status == res_off.status == "optimal"
+        u, u_off = float(res.x[mld.iu[0]]), float(res_off.x[off.iu[0]])
+        lo = max(u_prev + TS * PRM.input_min_mps2, PRM.input_min_mps2)
+        assert td.delta_e0 >= td_off.delta_e0
+        assert td.eb_safe_stop == (td.delta_e0 == 1 and td_off.delta_e0 == 0)
+        assert td.u_cap_mps2 == pytest.approx(safe_stop_cap(
+            gap, v0, a0, vp, 4.0, 3.8, F, TS, PRM.safe_stop_margin_m), abs=1e-9)
+        if td.eb_safe_stop:
+            entered += 1
+            assert td.u_cap_mps2 < lo and u == pytest.approx(-4.0, abs=1e-7)
+        elif td.delta_e0 == 0:
+            assert u <= max(td.u_cap_mps2, lo) + 1e-7
+            binding += int(td.u_cap_mps2 < u_off - 1e-6)
+    assert entered >= 5
+
+
+def test_cap_holds_back_a_follower_pulled_by_a_far_neighbour() -> None:
+    """Vehicle 2 at 10 m/s, accelerating at +1 m/s^2, hears vehicle 1 (2.5 m/s slower, cruising,
+    at the gap where the cap is +1 m/s^2, the middle of the comfort band) and the leader 30 m
+    further ahead than its spacing (fast): the far term pulls it forward; the cap holds
+    u(0) at +1 m/s^2, below what it chooses without it. The gap error is positive: no EB."""
+    v0, x0, lv = 10.0, 100.0, PRM.length_m
+    w = v0 + (1.0 + 4.0) / F + (1.0 + 4.0) * TS
+    g1 = w * w / 8.0 - 7.5 ** 2 / 8.0 + PRM.safe_stop_margin_m
+    assert g1 > PRM.headway_s * v0 + PRM.standstill_m
+    b1 = _belief(1, x0 + lv + g1, np.full(N + 1, 7.5))
+    b0 = _belief(0, x0 + 2 * lv + g1 + PRM.headway_s * 7.5 + PRM.standstill_m + 30.0,
+                 np.full(N + 1, 15.0))
+    u0 = {}
+    for on in (False, True):
+        mld = FollowerMLD(2, (0, 1), MLDParams(safe_stop=on))
+        td = mld.update(v0, 1.0, 1.0, x0, {0: b0, 1: b1})
+        res = BranchAndBound(mld.qp).solve()
+        assert res.status == "optimal" and td.delta_e0 == 0
+        u0[on] = float(res.x[mld.iu[0]])
+    assert td.u_cap_mps2 == pytest.approx(1.0, abs=1e-9)
+    assert u0[False] > 1.2
+    assert u0[True] == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.slow
+def test_the_fig5_collision_is_gone(tmp_path) -> None:
+    """The Fig. 5 run that collided with every other safety default (PER 0.5, r = 9, trial 3:
+    vehicle 9 hits vehicle 8 at 44.0 s) runs to 45 s without a collision with the check, and
+    still collides without it."""
+    import subprocess
+
+    import pandas as pd
+
+    base = [sys.executable, "-m", "cosim", "run", "--set", "channel.per=0.5",
+            "--set", "topology.r=9", "--set", "trial=3", "--set", "duration_s=45"]
+    out = {}
+    for on in (True, False):
+        d = tmp_path / str(on)
+        subprocess.run(base + ["--set", f"controller.smpc.safe_stop={str(on).lower()}",
+                               "--out", str(d)], check=True, capture_output=True)
+        m = pd.read_csv(d / "metrics.csv")
+        out[on] = int(m["collisions"].sum())
+    assert out == {True: 0, False: 1}
