@@ -96,11 +96,11 @@ def test_check_enters_eb_before_the_gap_threshold() -> None:
 
 def test_cap_binds_inside_the_comfort_band_and_only_adds_eb() -> None:
     """Random following cases (gap error -0.4..+2 m, the predecessor 5 m/s slower to 2 m/s
-    faster, cruising or braking): the optimum's u(0) never exceeds the cap (or the comfort band's lower end);
-    the check enters EB only where no input of the comfort band meets the cap, and never
-    leaves an EB the threshold set."""
+    faster, cruising or braking): the optimum's u(0) never exceeds the cap (or the comfort
+    band's lower end); the check enters EB only where no input of the comfort band meets the
+    cap, and never leaves an EB the threshold set."""
     rng = np.random.default_rng(8)
-    binding = entered = 0
+    entered = 0
     off_prm = MLDParams(leader_input_min_mps2=-3.8)
     on_prm = MLDParams(safe_stop=True, leader_input_min_mps2=-3.8)
     for _ in range(80):
@@ -117,7 +117,7 @@ def test_cap_binds_inside_the_comfort_band_and_only_adds_eb() -> None:
         td_off = off.update(v0, a0, u_prev, 100.0, {0: b})
         res, res_off = BranchAndBound(mld.qp).solve(), BranchAndBound(off.qp).solve()
         assert res.status == res_off.status == "optimal"
-        u, u_off = float(res.x[mld.iu[0]]), float(res_off.x[off.iu[0]])
+        u = float(res.x[mld.iu[0]])
         lo = max(u_prev + TS * PRM.input_min_mps2, PRM.input_min_mps2)
         assert td.delta_e0 >= td_off.delta_e0
         assert td.eb_safe_stop == (td.delta_e0 == 1 and td_off.delta_e0 == 0)
@@ -128,7 +128,6 @@ def test_cap_binds_inside_the_comfort_band_and_only_adds_eb() -> None:
             assert td.u_cap_mps2 < lo and u == pytest.approx(-4.0, abs=1e-7)
         elif td.delta_e0 == 0:
             assert u <= max(td.u_cap_mps2, lo) + 1e-7
-            binding += int(td.u_cap_mps2 < u_off - 1e-6)
     assert entered >= 5
 
 
