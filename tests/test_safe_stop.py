@@ -171,6 +171,7 @@ def test_the_fig5_collision_is_gone(tmp_path) -> None:
         d = tmp_path / str(on)
         subprocess.run(base + ["--set", f"controller.smpc.safe_stop={str(on).lower()}",
                                "--out", str(d)], check=True, capture_output=True)
-        m = pd.read_csv(d / "metrics.csv")
-        out[on] = int(m["collisions"].sum())
+        m = pd.read_csv(d / "metrics.csv", dtype={"vehicle": str})
+        row = m[(m.vehicle == "all") & (m.metric == "collisions")]
+        out[on] = int(row["value"].iloc[0])
     assert out == {True: 0, False: 1}
