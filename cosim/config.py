@@ -405,6 +405,12 @@ class Scenario(_Section):
             raise ConfigError(f"sensor.period_s = {self.sensor.period_s} s must be a multiple "
                               f"of timing.control_period_s = {self.timing.control_period_s} s "
                               "(the sensor is read at the control ticks)", "sensor.period_s")
+        margin = self.controller.smpc.eb_predict_margin_m
+        if margin >= self.platoon.eb_threshold_m:
+            raise ConfigError(f"controller.smpc.eb_predict_margin_m = {margin} m must be below "
+                              f"platoon.eb_threshold_m = {self.platoon.eb_threshold_m} m (the "
+                              "predicted EB mode starts that much before the threshold)",
+                              "controller.smpc.eb_predict_margin_m")
 
     # -- construction ------------------------------------------------------------------------
 

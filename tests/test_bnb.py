@@ -94,8 +94,11 @@ SAFETY_OPTIONS: dict[str, dict] = {
     "terminal": {"terminal_safety": True},
     "hop_decay": {"hop_decay": 0.5},
     "eb_hold": {"eb_hold_below_guard": True},
+    "safe_stop": {"safe_stop": True},
+    "eb_margin": {"eb_predict_margin_m": 0.3},
     "all": {"slack_linear_weight": -1.0, "gap_constraint": "chance", "terminal_safety": True,
-            "hop_decay": 0.5, "eb_hold_below_guard": True, "leader_input_min_mps2": -3.0},
+            "hop_decay": 0.5, "eb_hold_below_guard": True, "leader_input_min_mps2": -3.0,
+            "safe_stop": True, "eb_predict_margin_m": 0.3},
 }
 """The MIQP's safety options (issue 11), each alone and all together."""
 
@@ -110,6 +113,8 @@ def _option_live(mld, option: str) -> bool:
         "terminal": lambda: bool(np.isfinite(qp.hl[rows["terminal"]]).any()),
         "hop_decay": lambda: len(mld.in_neighbors) >= 2,
         "eb_hold": lambda: bool(np.isfinite(qp.hu[rows["eb_hold"]]).any()),
+        "safe_stop": lambda: mld.tick.eb_safe_stop or qp.ub[mld.iu[0]] < 3.0 - 1e-9,
+        "eb_margin": lambda: mld.tick.ref_active,  # every predicted mode boundary moves
     }
     if option == "all":
         return any(f() for f in checks.values())

@@ -37,6 +37,7 @@ def test_defaults_are_the_papers_fig4_experiment():
     smpc = sc.controller.smpc
     assert smpc.slack_linear_weight == -1.0 and smpc.terminal_safety and smpc.eb_hold_below_guard
     assert sc.gp.mean == "linear" and smpc.gap_constraint == "chance"
+    assert smpc.safe_stop and smpc.eb_predict_margin_m == 0.1
 
 
 def test_the_first_reading_preset_restores_every_legacy_default():
@@ -48,6 +49,7 @@ def test_the_first_reading_preset_restores_every_legacy_default():
     smpc = sc.controller.smpc
     assert (smpc.slack_linear_weight, smpc.gap_constraint, smpc.terminal_safety,
             smpc.hop_decay, smpc.eb_hold_below_guard) == (1000.0, "nominal", False, 1.0, False)
+    assert (smpc.safe_stop, smpc.eb_predict_margin_m) == (False, 0.0)
     assert sc.leader.input_min_mps2 == 0.0
     assert (sc.collision.action, sc.collision.eb_after_collision) == ("ghost", True)
     assert sc.output.safety_metrics is False
@@ -168,8 +170,9 @@ def test_registry_sections_resolve_to_the_same_json_as_before_the_registries():
         "channel": "075900aebfd7d5aa4f911e88a15ab9c8f6cba9a10ba9a46f56baa4433f3226de",
         # controller: re-pinned when issue 11 added the SMPC's safety keys (gap_constraint,
         # terminal_safety, terminal_margin_m, hop_decay, eb_hold_below_guard), and again for
-        # the safe-stopping check (safe_stop, safe_stop_margin_m)
-        "controller": "835679da11a1af31a4c9b0b452a953cd97d4c32ea69237d6c1600cf35662b9cf",
+        # the safe-stopping check and the predicted-EB margin (safe_stop, safe_stop_margin_m,
+        # eb_predict_margin_m)
+        "controller": "cc3bd84e58f082f10c9d28116fe8b905abb777c1e7bc873d9470ade97be05f0f",
         "topology": "dadb0473b01d584bd86eab6162a584efc3037106c42dc3ca0eaa08d575622317",
         "collision": "d659fe791f925a577cc08b73982a2fea58f08c6738ac7abd896478a254efb5a4",
         "output": "3134147f4d1665ed447e4403b77020d7afb8a0cb4860768f274d68ccd88c9149",

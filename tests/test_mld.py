@@ -91,7 +91,8 @@ def _direct_cost(mld: FollowerMLD, x_ego: float, v0: float, a0: float, u_prev: f
 
 @pytest.mark.parametrize("vehicle,neigh", [(1, (0,)), (4, (0, 1, 2, 3)), (5, (1, 3)),
                                            (3, (1, 2, 4, 6)), (2, (3,))])
-@pytest.mark.parametrize("options", [{}, {"hop_decay": 0.5, "slack_linear_weight": -1.0}])
+@pytest.mark.parametrize("options", [{}, {"hop_decay": 0.5, "slack_linear_weight": -1.0},
+                                     {"eb_predict_margin_m": 0.3}])
 def test_cost_equals_direct_formula(vehicle: int, neigh: tuple[int, ...], options) -> None:
     rng = np.random.default_rng(vehicle)
     mld = FollowerMLD(vehicle, neigh, MLDParams(**options))
@@ -196,6 +197,40 @@ def test_optimum_respects_mode_semantics() -> None:
                 assert TS * p.input_min_mps2 - 1e-6 <= du <= TS * p.input_max_mps2 + 1e-6
         xe = mld.to_export(x)
         assert mld.chance_log_prob(xe) >= N * np.log(p.chance_level_per_step) - 1e-9
+
+
+def test_predicted_eb_mode_starts_the_margin_before_the_threshold() -> None:
+    """With eb_predict_margin_m = 0.3 the optimum's predicted EB mode at k >= 1 is set iff the
+    predicted gap error (from the gap expression, not the mode's) is <= -(0.5 - 0.3) m, at
+    k = 0 iff the measured one is <= -0.5 m; with margin 0 the plain threshold."""
+    rng = np.random.default_rng(21)
+    seen = set()
+    for margin in (0.0, 0.3):
+        prm = MLDParams(eb_predict_margin_m=margin)
+        for _ in range(40):
+            case = random_case(rng, prm, close=bool(rng.random() < 0.5))
+            mld = build_mld(case, prm)
+            td = apply_case(mld, case)
+            if not td.ref_active:
+                continue
+            res = BranchAndBound(mld.qp).solve()
+            assert res.status == "optimal"
+            x = res.x
+            _, v, _ = mld.rollout(x)
+            v = np.r_[td.v0_mps, v]
+            de = np.round(x[mld.ide])
+            u, ev = x[mld.iu], mld._sigma * x[mld.ie]
+            for k in range(N):
+                d = mld._d_expr[k]
+                gap = d.cu @ u + d.ce @ ev + d.ct @ mld._theta
+                ge = gap - prm.headway_s * v[k] - prm.standstill_m
+                edge = ge + prm.eb_threshold_m - (margin if k >= 1 else 0.0)
+                if abs(edge) > 1e-6:
+                    assert de[k] == (edge <= 0.0)
+                    seen.add((margin, k >= 1, bool(de[k]),
+                              -prm.eb_threshold_m < ge <= -prm.eb_threshold_m + margin))
+    # the band between the two thresholds was met, and it is EB in the prediction only
+    assert (0.3, True, True, True) in seen
 
 
 def test_events_only_for_uncertain_reference() -> None:

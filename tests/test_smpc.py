@@ -269,6 +269,13 @@ def test_make_smpc_maps_the_safety_keys() -> None:
      ">= 0.0"),
     ({"controller.smpc.eb_hold_below_guard": "yes"}, "controller.smpc.eb_hold_below_guard",
      "true or false"),
+    ({"controller.smpc.safe_stop": "on"}, "controller.smpc.safe_stop", "true or false"),
+    ({"controller.smpc.safe_stop_margin_m": -0.1}, "controller.smpc.safe_stop_margin_m",
+     ">= 0.0"),
+    ({"controller.smpc.eb_predict_margin_m": 0.5}, "controller.smpc.eb_predict_margin_m",
+     "platoon.eb_threshold_m = 0.5"),
+    ({"controller.smpc.eb_predict_margin_m": -0.1}, "controller.smpc.eb_predict_margin_m",
+     ">= 0.0"),
     ({"leader.input_min_mps2": 1.0}, "leader.input_min_mps2", "<= 0.0"),
     ({"leader.input_min_mps2": -25.0}, "leader.input_min_mps2", ">= -20.0"),
 ])

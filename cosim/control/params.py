@@ -80,6 +80,10 @@ class SMPCConfig(Section):
                             "no input in the comfort band meets the cap (docs/smpc.md)")
     safe_stop_margin_m: float = param(0.5, "gap left after both stop (safe_stop only)",
                                       unit="m", ge=0.0, le=50.0)
+    eb_predict_margin_m: float = param(0.1, "the predicted EB mode (k >= 1) starts this "
+                                       "much before the threshold, so that the plan does not "
+                                       "ride the threshold (0 = the paper's DHSA)", unit="m",
+                                       ge=0.0, le=10.0)
     eb_hold_below_guard: bool = param(True, "EB mode below the moving guard (v <= 2 |a_min| "
                                       "t_s) forbids accelerating: u(k) <= 0")
     node_limit: int = param(5000, "branch-and-bound node limit per tick (best incumbent "

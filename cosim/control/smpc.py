@@ -187,7 +187,7 @@ def mld_params(scenario: Any) -> MLDParams:
         terminal_safety=sm.terminal_safety, terminal_margin_m=sm.terminal_margin_m,
         hop_decay=sm.hop_decay, eb_hold_below_guard=sm.eb_hold_below_guard,
         leader_input_min_mps2=leader_input_min_mps2(scenario), safe_stop=sm.safe_stop,
-        safe_stop_margin_m=sm.safe_stop_margin_m)
+        safe_stop_margin_m=sm.safe_stop_margin_m, eb_predict_margin_m=sm.eb_predict_margin_m)
 
 
 def make_smpc(scenario: Any, vehicle: int, in_neighbors: tuple[int, ...]) -> SMPCController:

@@ -85,7 +85,7 @@ def cost_residuals(lay: Layout, prm: MLDParams, vehicle: int, in_neighbors: tupl
     if ref is not None:
         for k in range(1, N + 1):
             dd = g_expr[k].copy()
-            dd.ct[TH_ONE] -= prm.eb_threshold_m
+            dd.ct[TH_ONE] -= prm.eb_threshold_m - prm.eb_predict_margin_m  # the gap error
             res.append(dd)
             wts.append(prm.q_gap_error)
             tags.append(-2)

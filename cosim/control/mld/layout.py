@@ -186,7 +186,8 @@ def reference_gap(prm: MLDParams, n_unheard: int, x_ref: list[Lin], ex: list[Lin
 
     ``d(k) = x_p(k) - x(k) - l_v - m (tau v(k) + d_s + l_v)`` (``m`` unheard vehicles between
     the reference predecessor and the ego, assumed at their desired spacing) and
-    ``g(k) = d(k) - tau v(k) - d_s + d_under`` (EB mode: ``g <= 0``).
+    ``g(k) = d(k) - tau v(k) - d_s + d_under`` (EB mode: ``g <= 0``), at k >= 1 minus
+    ``eb_predict_margin_m`` (the predicted EB mode starts that much before the threshold).
     """
     tau, ds, lv = prm.headway_s, prm.standstill_m, prm.length_m
     m = n_unheard
@@ -199,6 +200,6 @@ def reference_gap(prm: MLDParams, n_unheard: int, x_ref: list[Lin], ex: list[Lin
         dd = d - ev[k] * tau
         dd.ct[TH_ONE] -= ds
         g = dd.copy()
-        g.ct[TH_ONE] += prm.eb_threshold_m
+        g.ct[TH_ONE] += prm.eb_threshold_m - (prm.eb_predict_margin_m if k >= 1 else 0.0)
         g_expr.append(g)
     return d_expr, g_expr

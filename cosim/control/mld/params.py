@@ -74,6 +74,10 @@ class MLDParams:
         ego enters EB mode at k = 0 (a departure from the paper's DHSA, docs/smpc.md).
     safe_stop_margin_m : float
         Gap the safe-stopping check leaves after both vehicles stop (m).
+    eb_predict_margin_m : float
+        The predicted EB mode (k >= 1) starts this much before the threshold: delta_e(k) = 1
+        iff the predicted gap error <= -(eb_threshold_m - this); delta_e(0) keeps the
+        threshold (m, in [0, eb_threshold_m)).
     """
 
     horizon_steps: int = 7
@@ -108,6 +112,7 @@ class MLDParams:
     leader_input_min_mps2: float = -4.0
     safe_stop: bool = False
     safe_stop_margin_m: float = 0.5
+    eb_predict_margin_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.horizon_steps < 1:
@@ -128,6 +133,8 @@ class MLDParams:
             raise ValueError("terminal_margin_m must be >= 0 and leader_input_min_mps2 < 0")
         if self.safe_stop_margin_m < 0.0:
             raise ValueError("safe_stop_margin_m must be >= 0")
+        if not 0.0 <= self.eb_predict_margin_m < self.eb_threshold_m:
+            raise ValueError("eb_predict_margin_m must be in [0, eb_threshold_m)")
 
     @property
     def moving_speed_mps(self) -> float:

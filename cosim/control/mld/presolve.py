@@ -369,7 +369,7 @@ def predecessor_maps(lay: Layout, prm: MLDParams, n_unheard: int,
     N, Gn, ts = lay.N, lay.N, prm.step_s
     n_t = lay.n_theta
     g_const = (prm.length_m + n_unheard * (prm.standstill_m + prm.length_m)
-               + prm.standstill_m - prm.eb_threshold_m)
+               + prm.standstill_m - prm.eb_threshold_m + prm.eb_predict_margin_m)
     xm = np.zeros((max(N - 1, 0), n_t))
     xs = np.zeros((max(N - 1, 0), Gn))
     for k in range(1, N):
