@@ -86,6 +86,9 @@ def outcome_table(m: pd.DataFrame, by: list[str]) -> pd.DataFrame:
     out["runs with a collision"] = [f"{s:.0%}" for s in col.share_positive]
     out["min gap [m] (mean)"] = [_fmt(v) for v in gap["mean"]]
     out["RMS gap error [m]"] = [_fmt(v) for v in rms["mean"]]
+    if (m.metric == "eb_safe_stop_s").any():  # the part of EB the safe-stopping check entered
+        chk = summarise(m, by, "eb_safe_stop_s")
+        out["EB by the check [s]"] = [_fmt(v, 1) for v in chk["mean"]]
     out["runs"] = eb["n"].astype(int)
     return out
 
@@ -365,6 +368,12 @@ def main(argv=None) -> int:
         "weights": (["controller.smpc.c_gap", "controller.smpc.c_speed", "channel.per",
                      "topology.r"], None, None),
         "gp_mean": (["gp.mean", "channel.per", "topology.r"], "channel.per", "gp.mean"),
+        "driving_cycles": (["leader.trace_csv", "topology.r"], None, None),
+        "safe_stop_check": (["controller.smpc.safe_stop", "channel.per", "topology.r"], None,
+                            None),
+        "eb_margin_screen": (["controller.smpc.eb_predict_margin_m", "topology.r"], None, None),
+        "eb_margin_screen_per0": (["controller.smpc.eb_predict_margin_m", "topology.r"], None,
+                                  None),
     }
     for name, (by, x, group) in whatif.items():
         m = _read(root / name, "metrics.csv")
@@ -400,6 +409,20 @@ def main(argv=None) -> int:
                                           "eb_duration_s", zipped=["channel.per"])
                     lines.append(f"- r = {r}: {other} minus i.i.d., total EB: "
                                  f"{_diff(d.iloc[0], 1)} s")
+            lines.append("")
+        if name == "safe_stop_check":
+            for per in sorted(m["channel.per"].unique()):
+                for r in sorted(m["topology.r"].unique()):
+                    sub = m[(m["channel.per"] == per) & (m["topology.r"] == r)]
+                    parts = []
+                    for metric in ("eb_duration_s", "collisions", "min_gap_m"):
+                        d = paired_difference(sub, "controller.smpc.safe_stop", False, True,
+                                              metric)
+                        parts.append(f"{metric} {_diff(d.iloc[0])}")
+                        numbers[f"safe_stop_check.per{per:g}.r{r}.{metric}.diff"] = float(
+                            d.mean_diff.iloc[0])
+                    lines.append(f"- PER {per:g}, r = {r}: check on minus off: "
+                                 + "; ".join(parts))
             lines.append("")
         if name == "gp_mean":
             for per in sorted(m["channel.per"].unique()):
