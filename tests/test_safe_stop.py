@@ -24,24 +24,36 @@ def _belief(sender: int, x0: float, v) -> Belief:
     return Belief.create(sender, "plan", 0.1, x, v, np.zeros(N + 1), np.zeros(N + 1))
 
 
-def _stop_position(x: float, v: float, a: float, inputs, h_s: float = 1e-3) -> float:
-    """Where the exact plant (a' = f (u - a), v >= 0) comes to rest under ``inputs(t)``."""
+def _min_gap(gap: float, ego: tuple[float, float], ego_input, pred: tuple[float, float],
+             pred_input, h_s: float = 1e-3) -> float:
+    """The smallest gap on the exact plant (a' = f (u - a), v >= 0) until the ego is at rest
+    and the predecessor's speed cannot fall further (both at rest, or it drives on)."""
     phi, gam = exact_discretisation(F, h_s)
-    s = np.array([x, v, a])
+    e = np.array([0.0, ego[0], ego[1]])
+    p = np.array([gap + PRM.length_m, pred[0], pred[1]])
+    low = gap
     t = 0.0
-    while s[1] > 0.0 or t == 0.0:
-        s = phi @ s + gam * inputs(t)
+    while t < 60.0:
+        e = phi @ e + gam * ego_input(t)
+        p = phi @ p + gam * pred_input(t)
+        for s_ in (e, p):
+            if s_[1] < 0.0:
+                s_[1] = 0.0
+                s_[2] = 0.0
         t += h_s
-        if s[1] < 0.0:
-            s[1] = 0.0
+        low = min(low, p[0] - PRM.length_m - e[0])
+        if e[1] == 0.0 and (p[1] == 0.0 or p[1] >= e[1]) and t > TS:
             break
-    return float(s[0])
+    return float(low)
 
 
-def test_cap_keeps_the_exact_plant_behind_a_predecessor_braking_at_its_limit() -> None:
-    """Holding u(0) = cap for one period and braking at the limit after, the exact plant stops
-    at least the margin behind the predecessor braking at its limit from now (whatever its
-    acceleration now, >= -b_p), and the bound is tight to within centimetres to decimetres."""
+def test_cap_keeps_the_gap_at_every_instant_on_the_exact_plant() -> None:
+    """Holding u(0) = cap for one period and braking at the limit after, the ego keeps the
+    margin (or the present gap, if smaller) at every instant behind a predecessor that brakes
+    at its limit from now (whatever its acceleration now, >= -b_p) or drives at random inputs
+    >= -b_p; against the worst
+    predecessor (already braking at its limit, with the followers' equal limits) the bound is
+    tight to a few decimetres."""
     rng = np.random.default_rng(5)
     checked = 0
     for _ in range(40):
@@ -52,25 +64,30 @@ def test_cap_keeps_the_exact_plant_behind_a_predecessor_braking_at_its_limit() -
         # the gap at which a drawn input is the cap
         u_star = float(rng.uniform(-B, 3.0))
         w = v + max(a + B, 0.0) / F + (u_star + B) * TS
-        gap = w * w / (2.0 * B) - vp * vp / (2.0 * bp) + 0.5
+        gap = w * w / (2.0 * min(B, bp)) - vp * vp / (2.0 * bp) + 0.5
         if gap < 0.3:
             continue
         cap = safe_stop_cap(gap, v, a, vp, B, bp, F, TS, 0.5)
         assert cap == pytest.approx(u_star, abs=1e-9)
         checked += 1
-        ego = _stop_position(0.0, v, a, lambda t, c=cap: c if t < TS else -B)
+        ego = lambda t, c=cap: c if t < TS else -B  # noqa: E731
         ap = float(rng.uniform(-bp, 3.0))
-        pred = _stop_position(gap + PRM.length_m, vp, ap, lambda t, bp=bp: -bp)
-        left = pred - PRM.length_m - ego
-        assert left >= 0.5 - 1e-6
-        # the worst predecessor (already braking at its limit) leaves little over the margin
-        worst = _stop_position(gap + PRM.length_m, vp, -bp, lambda t, bp=bp: -bp)
-        assert worst - PRM.length_m - ego <= 0.5 + 0.02 * v + 0.3
+        keep = min(0.5, gap) - 1e-6  # the margin, or the present gap if it is smaller
+        assert _min_gap(gap, (v, a), ego, (vp, ap), lambda t, bp=bp: -bp) >= keep
+        steps = rng.uniform(-bp, 3.0, 700)
+        wander = lambda t, st=steps: float(st[min(int(t / TS), 699)])  # noqa: E731
+        assert _min_gap(gap, (v, a), ego, (vp, ap), wander) >= keep
+        if bp == B:  # equal limits: tight (b_p < b: the ego's credit is b_p, not b)
+            worst = _min_gap(gap, (v, a), ego, (vp, -bp), lambda t, bp=bp: -bp)
+            assert worst <= 0.5 + 0.02 * v + 0.3
     assert checked >= 15
     # no room at all: -inf; cruising at the desired gap: far above the input bound
     assert safe_stop_cap(0.2, 10.0, 0.0, 5.0, B, 4.0, F, TS, 0.5) < -B
     assert safe_stop_cap(0.4, 0.0, 0.0, 0.0, B, 4.0, F, TS, 0.5) == -np.inf
     assert safe_stop_cap(0.6 * 20.0 + 2.0, 20.0, 0.0, 20.0, B, 4.0, F, TS, 0.5) > 3.0
+    # a follower just faster than a leader braking at 3.8, 0.1 m behind it: the stopping
+    # points alone would be ordered (the leader stops 5 m further on), the gap closes first
+    assert safe_stop_cap(0.1, 30.0, 0.0, 29.9, B, 3.8, F, TS, 0.5) < -B
 
 
 def test_check_enters_eb_before_the_gap_threshold() -> None:
@@ -157,21 +174,22 @@ def test_cap_holds_back_a_follower_pulled_by_a_far_neighbour() -> None:
 
 @pytest.mark.slow
 def test_the_fig5_collision_is_gone(tmp_path) -> None:
-    """The Fig. 5 run that collided with every other safety default (PER 0.5, r = 9, trial 3:
-    vehicle 9 hits vehicle 8 at 44.0 s) runs to 45 s without a collision with the check, and
-    still collides without it."""
+    """The Fig. 5 run that collided with the safety defaults before the check and the
+    predicted-EB margin (PER 0.5, r = 9, trial 3: vehicle 9 hits vehicle 8 at 44.0 s) runs to
+    45 s without a collision with the defaults, and still collides with both off."""
     import subprocess
 
     import pandas as pd
 
     base = [sys.executable, "-m", "cosim", "run", "--set", "channel.per=0.5",
             "--set", "topology.r=9", "--set", "trial=3", "--set", "duration_s=45"]
+    legacy = ["--set", "controller.smpc.safe_stop=false",
+              "--set", "controller.smpc.eb_predict_margin_m=0"]
     out = {}
-    for on in (True, False):
-        d = tmp_path / str(on)
-        subprocess.run(base + ["--set", f"controller.smpc.safe_stop={str(on).lower()}",
-                               "--out", str(d)], check=True, capture_output=True)
+    for name, extra in (("defaults", []), ("before", legacy)):
+        d = tmp_path / name
+        subprocess.run(base + extra + ["--out", str(d)], check=True, capture_output=True)
         m = pd.read_csv(d / "metrics.csv", dtype={"vehicle": str})
         row = m[(m.vehicle == "all") & (m.metric == "collisions")]
-        out[on] = int(row["value"].iloc[0])
-    assert out == {True: 0, False: 1}
+        out[name] = int(row["value"].iloc[0])
+    assert out == {"defaults": 0, "before": 1}

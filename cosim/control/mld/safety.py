@@ -220,15 +220,21 @@ def safe_stop_cap(gap_m: float, v_mps: float, a_mps2: float, v_pred_mps: float,
     """The largest u(0) that keeps the ego able to stop behind its immediate predecessor.
 
     The ego holds u(0) for one period ``t_s`` and then brakes at ``-b`` (its limit, the EB
-    input); the predecessor brakes at its limit ``-b_p`` from now. With the driveline lag
-    a' = f (u - a) (the exact plant, in continuous time) the ego's speed stays below
-    ``W - b t`` with ``W = v + max(a + b, 0) / f + (u(0) + b) t_s`` (the lag passes on the
-    integral of the input's excess over ``-b``, ``(u(0) + b) t_s``, and the decay of the
-    present acceleration's excess, at most ``(a + b) / f``), so it stops within
-    ``W^2 / (2 b)``; the predecessor cannot decelerate harder than ``b_p``, so it stops no
-    closer than ``v_p^2 / (2 b_p)`` ahead of where it is. The check
-    ``gap + v_p^2 / (2 b_p) - W^2 / (2 b) >= margin`` weakens as u(0) grows: it holds
-    exactly for u(0) <= the returned cap.
+    input); the predecessor brakes at its limit ``-b_p`` from now (or less hard: it cannot
+    decelerate harder). With the driveline lag a' = f (u - a) (the exact plant, in continuous
+    time) the ego's speed stays below ``W - b t`` with
+    ``W = v + max(a + b, 0) / f + (u(0) + b) t_s`` (the lag passes on the integral of the
+    input's excess over ``-b``, ``(u(0) + b) t_s``, and the decay of the present
+    acceleration's excess, at most ``(a + b) / f``), hence below ``W - b' t`` with
+    ``b' = min(b, b_p)``; the predecessor's speed stays above ``v_p - b_p t``. Against that
+    pair of paths the gap falls monotonically until the ego's bound stops (equal
+    decelerations, or the predecessor braking harder), so the gap never falls below the
+    margin (or the present gap, if smaller) when
+    ``gap + v_p^2 / (2 b_p) - W^2 / (2 b') >= margin``. (With the ego's own ``b > b_p`` in
+    the last term the stopping points would be ordered while the gap closes on the way: a
+    follower just faster than a leader braking at -3.8 would be "safe" at a gap of 0.1 m.)
+    The check weakens as u(0) grows: it holds exactly for
+    u(0) <= the returned cap.
 
     Parameters
     ----------
@@ -243,7 +249,7 @@ def safe_stop_cap(gap_m: float, v_mps: float, a_mps2: float, v_pred_mps: float,
     f_per_s, step_s : float
         The driveline bandwidth and the control period.
     margin_m : float
-        The gap left after both stop.
+        The gap kept at every instant.
 
     Returns
     -------
@@ -253,10 +259,11 @@ def safe_stop_cap(gap_m: float, v_mps: float, a_mps2: float, v_pred_mps: float,
         limit is the best left.
     """
     b = brake_mps2
+    b_stop = b if b < brake_pred_mps2 else brake_pred_mps2
     room = gap_m + v_pred_mps * v_pred_mps / (2.0 * brake_pred_mps2) - margin_m
     if room < 0.0:
         return -np.inf
-    w_max = (2.0 * b * room) ** 0.5
+    w_max = (2.0 * b_stop * room) ** 0.5
     excess = a_mps2 + b
     w_now = v_mps + (excess / f_per_s if excess > 0.0 else 0.0)
     return -b + (w_max - w_now) / step_s
