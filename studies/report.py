@@ -370,6 +370,7 @@ def main(argv=None) -> int:
         "gp_mean": (["gp.mean", "channel.per", "topology.r"], "channel.per", "gp.mean"),
         "driving_cycles": (["leader.trace_csv", "topology.r"], None, None),
         "latency_per0": (["gp.enabled", "topology.r", "channel.latency_s"], None, None),
+        "safety_screen_centred": (["channel.per", "topology.r"], None, None),
         "safe_stop_check": (["controller.smpc.safe_stop", "channel.per", "topology.r"], None,
                             None),
         "eb_margin_screen": (["controller.smpc.eb_predict_margin_m", "topology.r"], None, None),
