@@ -382,6 +382,8 @@ def main(argv=None) -> int:
         if m is None:
             missing.append(name)
             continue
+        if "leader.trace_csv" in m:  # resolved to a path on the machine that ran it
+            m["leader.trace_csv"] = m["leader.trace_csv"].map(lambda v: Path(str(v)).name)
         lines += [f"## Study `{name}`", ""]
         if x is not None:  # one figure per look-ahead depth
             for r in sorted(m["topology.r"].unique()):
