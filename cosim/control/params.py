@@ -75,10 +75,11 @@ class SMPCConfig(Section):
     hop_decay: float = param(0.5, "in-neighbour i's c_d, c_v scaled by this^(|n - i| - 1) "
                              "(1 = equal weights)", gt=0.0, le=1.0)
     safe_stop: bool = param(True, "safe-stopping check at k = 0: u(0) capped so that the ego, "
-                            "braking at its limit from the next tick, stops behind its "
-                            "immediate predecessor braking at its limit from now; EB mode when "
-                            "no input in the comfort band meets the cap (docs/smpc.md)")
-    safe_stop_margin_m: float = param(0.5, "gap left after both stop (safe_stop only)",
+                            "braking at its limit from the next tick, keeps the margin at "
+                            "every instant behind its immediate predecessor braking at its "
+                            "limit from now; EB mode when no input in the comfort band meets "
+                            "the cap (docs/smpc.md)")
+    safe_stop_margin_m: float = param(0.5, "gap the check keeps at every instant (safe_stop)",
                                       unit="m", ge=0.0, le=50.0)
     eb_predict_margin_m: float = param(0.1, "the predicted EB mode (k >= 1) starts this "
                                        "much before the threshold, so that the plan does not "

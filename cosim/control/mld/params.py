@@ -73,7 +73,7 @@ class MLDParams:
         its state now, would stop; when no input inside the comfort band meets the cap, the
         ego enters EB mode at k = 0 (a departure from the paper's DHSA, docs/smpc.md).
     safe_stop_margin_m : float
-        Gap the safe-stopping check leaves after both vehicles stop (m).
+        Gap the safe-stopping check keeps at every instant (m).
     eb_predict_margin_m : float
         The predicted EB mode (k >= 1) starts this much before the threshold: delta_e(k) = 1
         iff the predicted gap error <= -(eb_threshold_m - this); delta_e(0) keeps the
