@@ -5,7 +5,7 @@ cd "$(dirname "$0")/.."
 JOBS="${JOBS:-2}"
 for s in paper_fig4_ideal paper_fig3_prediction paper_fig5_per05 paper_fig7_eb gp_mean \
          controllers bursty topology_zoo latency weights driving_cycles safety_ablation \
-         safety_screen_cycles safe_stop_check eb_margin_screen; do
+         safety_screen_cycles safe_stop_check eb_margin_screen safety_screen_centred; do
   cosim sweep "studies/$s/study.toml" --out "out/$s" --jobs "$JOBS"
 done
 cosim sweep studies/latency/per0.toml --out out/latency_per0 --jobs "$JOBS"

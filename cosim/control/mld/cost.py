@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .layout import TH_ONE, TH_UPREV, Layout, Lin
+from .layout import TH_ONE, TH_UPREV, Layout, Lin, eb_mode_offset_m
 from .params import MLDParams
 
 __all__ = ["CostResiduals", "cost_residuals"]
@@ -85,7 +85,7 @@ def cost_residuals(lay: Layout, prm: MLDParams, vehicle: int, in_neighbors: tupl
     if ref is not None:
         for k in range(1, N + 1):
             dd = g_expr[k].copy()
-            dd.ct[TH_ONE] -= prm.eb_threshold_m - prm.eb_predict_margin_m  # the gap error
+            dd.ct[TH_ONE] -= eb_mode_offset_m(prm, k)  # the gap error
             res.append(dd)
             wts.append(prm.q_gap_error)
             tags.append(-2)

@@ -17,7 +17,7 @@ import numpy as np
 from .params import MLDParams
 
 __all__ = ["Layout", "Lin", "TH_ONE", "TH_V0", "TH_A0", "TH_UPREV", "TH_XP0", "ego_states",
-           "belief_states", "reference_gap"]
+           "belief_states", "reference_gap", "eb_mode_offset_m"]
 
 TH_ONE, TH_V0, TH_A0, TH_UPREV, TH_XP0 = 0, 1, 2, 3, 4
 """Positions in theta of the constant 1, the ego's v0, a0, u_prev and the reference
@@ -180,6 +180,15 @@ def belief_states(lay: Layout, ref: int | None, others: tuple[int, ...],
     return xb, vb
 
 
+def eb_mode_offset_m(prm: MLDParams, k: int) -> float:
+    """The EB mode's expression minus the gap error at step k: ``g(k) = gap error + this``.
+
+    ``d_under`` at k = 0 (the paper's threshold); at k >= 1 less ``eb_predict_margin_m`` (the
+    predicted mode starts that much before the threshold).
+    """
+    return prm.eb_threshold_m - (prm.eb_predict_margin_m if k >= 1 else 0.0)
+
+
 def reference_gap(prm: MLDParams, n_unheard: int, x_ref: list[Lin], ex: list[Lin],
                   ev: list[Lin]) -> tuple[list[Lin], list[Lin]]:
     """The gap to the (estimated) immediate predecessor and the EB-mode expression, k = 0..N.
@@ -200,6 +209,6 @@ def reference_gap(prm: MLDParams, n_unheard: int, x_ref: list[Lin], ex: list[Lin
         dd = d - ev[k] * tau
         dd.ct[TH_ONE] -= ds
         g = dd.copy()
-        g.ct[TH_ONE] += prm.eb_threshold_m - (prm.eb_predict_margin_m if k >= 1 else 0.0)
+        g.ct[TH_ONE] += eb_mode_offset_m(prm, k)
         g_expr.append(g)
     return d_expr, g_expr

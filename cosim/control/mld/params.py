@@ -69,9 +69,10 @@ class MLDParams:
     safe_stop : bool
         The safe-stopping check at k = 0 (:func:`cosim.control.mld.safety.safe_stop_cap`):
         u(0) is capped so that, holding it for one period and braking at the limit after,
-        the ego still stops behind where its immediate predecessor, braking at its limit from
-        its state now, would stop; when no input inside the comfort band meets the cap, the
-        ego enters EB mode at k = 0 (a departure from the paper's DHSA, docs/smpc.md).
+        the ego keeps ``safe_stop_margin_m`` at every instant behind its immediate
+        predecessor braking at its limit from its state now; when no input inside the comfort
+        band meets the cap, the ego enters EB mode at k = 0 (a departure from the paper's
+        DHSA, docs/smpc.md).
     safe_stop_margin_m : float
         Gap the safe-stopping check keeps at every instant (m).
     eb_predict_margin_m : float

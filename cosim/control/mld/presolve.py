@@ -368,6 +368,7 @@ def predecessor_maps(lay: Layout, prm: MLDParams, n_unheard: int,
     """
     N, Gn, ts = lay.N, lay.N, prm.step_s
     n_t = lay.n_theta
+    # the constant of g(k), k >= 1 (layout.eb_mode_offset_m; written out, same rounding)
     g_const = (prm.length_m + n_unheard * (prm.standstill_m + prm.length_m)
                + prm.standstill_m - prm.eb_threshold_m + prm.eb_predict_margin_m)
     xm = np.zeros((max(N - 1, 0), n_t))

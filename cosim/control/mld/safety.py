@@ -15,7 +15,7 @@ where they are not rigorous) are in ``docs/smpc.md``, "Safety options".
 * :func:`stop_secant` (``terminal_safety``): a line above the ego's stopping distance
   ``max(w, 0)^2 / (2 b)`` on the interval of ``w``;
 * :func:`safe_stop_cap` (``safe_stop``): the largest u(0) after which braking at the limit
-  still stops the ego behind its immediate predecessor braking at its limit from now.
+  keeps the margin at every instant behind the immediate predecessor braking at its limit.
 """
 
 from __future__ import annotations
