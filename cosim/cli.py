@@ -280,6 +280,10 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--shard", metavar="K/N", default=None,
                    help="run only the runs whose index in the sorted run-id list is K mod N "
                    "(0 <= K < N), e.g. for job arrays")
+    s.add_argument("--order-from", metavar="RUNS", default=None,
+                   help="a runs table (runs.csv) of an earlier output of these runs: submit "
+                   "them longest first by its recorded wall times (default: by an estimate "
+                   "from each scenario)")
     s.add_argument("--retry-failed", action="store_true",
                    help="rerun runs that failed before (default: a failure part counts as "
                    "done)")
@@ -312,6 +316,7 @@ def _merged_files(names: Sequence[str], fmt: str) -> str:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from .study import Study, merge, parse_shard, run_study, select_shard
+    from .study.runner import read_run_times
     from .study.spec import cell
     from .study.store import check_out_dir
 
@@ -327,6 +332,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                           "--max-restarts")
     out = Path(args.out) if args.out else Path("out") / study.name
     check_out_dir(out, "--out")
+    run_times = read_run_times(args.order_from) if args.order_from else None
     specs = study.runs()
     if args.dry_run:
         keys = study.axis_keys
@@ -338,7 +344,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         return 0
     progress = False if args.no_progress else None
     common = {"shard": shard, "progress": progress, "retry_failed": args.retry_failed,
-              "max_restarts": args.max_restarts, "runs": specs}
+              "max_restarts": args.max_restarts, "runs": specs, "run_times": run_times}
     if args.dask or args.dask_local:
         client = _dask_client(args.dask, args.jobs)
         try:
@@ -442,8 +448,8 @@ def _parser() -> argparse.ArgumentParser:
     t = sub.add_parser("topologies", help="list the topology catalogue")
     t.set_defaults(func=_cmd_topologies)
 
-    b = sub.add_parser("bench", help="benchmarks (engine, gp, mpc)")
-    b.add_argument("what", choices=("engine", "gp", "mpc"))
+    b = sub.add_parser("bench", help="benchmarks (engine, gp, mpc, study)")
+    b.add_argument("what", choices=("engine", "gp", "mpc", "study"))
     b.add_argument("--out", default=None, help="also write the markdown report here")
     b.add_argument("--quick", action="store_true", help="fewer repetitions")
     b.add_argument("-o", "--option", dest="options", action="append", default=[],

@@ -169,6 +169,91 @@ def ablation_section(m: pd.DataFrame, numbers: dict) -> list[str]:
     return lines
 
 
+CANDIDATES = (
+    ("linear (default)", "paper_fig7_eb", "driving_cycles"),
+    ("centred", "paper_fig7_eb_centred", "driving_cycles_centred"),
+)
+"""FORMULATION 9's candidates: label, Fig. 7 grid study, driving-cycles study (folders)."""
+
+
+def _platoon(m: pd.DataFrame, metric: str) -> pd.DataFrame:
+    return m[(m.metric == metric) & (m.vehicle.astype(str) == "all")]
+
+
+def candidates_section(root: Path, numbers: dict) -> list[str]:
+    """FORMULATION 9's rule for defaults applied to the two candidates: (1) collisions on
+    the whole Fig. 7 grid and the driving cycles, (2) the paper's four claims."""
+    rows, claims, cyc = [], [], []
+    found = 0
+    for label, grid, cycles in CANDIDATES:
+        m = _read(root / grid, "metrics.csv")
+        mc = _read(root / cycles, "metrics.csv")
+        if m is None:
+            continue
+        found += 1
+        key = label.split()[0]
+        col = _platoon(m, "collisions")
+        gap = _platoon(m, "min_gap_m").value
+        ttc = _platoon(m, "min_ttc_s").value
+        row = {"candidate": label, "grid runs": m.run_id.nunique(),
+               "grid runs with a collision": int((col.value > 0).sum()),
+               "smallest gap [m]": _fmt(gap.min()), "smallest TTC [s]": _fmt(ttc.min())}
+        if mc is not None:
+            cc = _platoon(mc, "collisions")
+            row.update({"cycle runs": mc.run_id.nunique(),
+                        "cycle runs with a collision": int((cc.value > 0).sum()),
+                        "cycles: smallest gap [m]": _fmt(_platoon(mc, "min_gap_m").value.min())})
+            if "leader.trace_csv" in mc:
+                mc = mc.assign(**{"leader.trace_csv": mc["leader.trace_csv"].map(
+                    lambda v: Path(str(v)).name)})
+            eb = summarise(mc, ["leader.trace_csv", "topology.r"], "eb_duration_s")
+            for _, r in eb.iterrows():
+                cyc.append({"candidate": label, "cycle": r["leader.trace_csv"],
+                            "r": int(r["topology.r"]), "runs": int(r.n),
+                            "EB total [s] (95% CI)": _ci(r, 1)})
+        else:
+            row.update({"cycle runs": 0, "cycle runs with a collision": "-",
+                        "cycles: smallest gap [m]": "-"})
+        rows.append(row)
+        numbers[f"rule.{key}.grid_runs"] = int(row["grid runs"])
+        numbers[f"rule.{key}.grid_collision_runs"] = int(row["grid runs with a collision"])
+        if mc is not None:
+            numbers[f"rule.{key}.cycle_runs"] = int(row["cycle runs"])
+            numbers[f"rule.{key}.cycle_collision_runs"] = int(row["cycle runs with a collision"])
+        # the paper's claims
+        eb0 = summarise(m[m["channel.per"] == 0.0], ["topology.r"], "eb_duration_s")
+        d = paired_difference(m, "topology.r", 1, 9, "eb_duration_s", by=["channel.per"])
+        d = d.set_index("channel.per")
+        c = {"candidate": label,
+             "(1) ideal: largest mean EB over r at PER 0 [s]": _fmt(eb0["mean"].max(), 2)}
+        for per, name in ((0.5, "(2) PER 0.5"), (0.6, "(3) PER 0.6 (paper ~ -30 %)"),
+                          (0.1, "(4) PER 0.1"), (0.2, "(4) PER 0.2")):
+            if per in d.index:
+                r = d.loc[per]
+                rel = f" ({r.relative_change:+.0%})" if np.isfinite(r.relative_change) else ""
+                c[f"{name}: EB r1, r9; r9 - r1 [s]"] = (
+                    f"{r['mean_topology.r=1']:.2f}, {r['mean_topology.r=9']:.2f}; "
+                    + _diff(r, 2) + rel)
+                numbers[f"rule.{key}.per{per:g}.diff"] = float(r.mean_diff)
+                numbers[f"rule.{key}.per{per:g}.rel"] = float(r.relative_change)
+        numbers[f"rule.{key}.per0.max_mean_eb"] = float(eb0["mean"].max())
+        claims.append(c)
+    if not found:
+        return []
+    out = ["## FORMULATION 9's rule for defaults: the two candidates", "",
+           "Linear = the defaults (GP mean linear, chance-tightened gap rows); centred = "
+           "`gp.mean = \"centred\"`, `controller.smpc.gap_constraint = \"nominal\"` (everything "
+           "else as by default). Same seeds and trials, so the loss draws are shared.", "",
+           "Criterion (1), no collision on the whole grid and the driving cycles:", ""]
+    out += _table(pd.DataFrame(rows))
+    out += ["Criterion (2), the paper's claims (paired 9- minus 1-look-ahead, 95 % CI, "
+            "relative change of the means):", ""]
+    out += _table(pd.DataFrame(claims))
+    if cyc:
+        out += ["Driving cycles (PER 0.5) per candidate:", ""] + _table(pd.DataFrame(cyc))
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out-root", default="out")
@@ -357,6 +442,9 @@ def main(argv=None) -> int:
     else:
         missing.append("safety_ablation")
 
+    # -- FORMULATION 9's candidates ------------------------------------------------------------
+    lines += candidates_section(root, numbers)
+
     # -- what-if studies --------------------------------------------------------------------
     whatif = {
         "latency": (["channel.latency_s", "channel.per", "topology.r"], "channel.latency_s",
@@ -369,6 +457,8 @@ def main(argv=None) -> int:
                      "topology.r"], None, None),
         "gp_mean": (["gp.mean", "channel.per", "topology.r"], "channel.per", "gp.mean"),
         "driving_cycles": (["leader.trace_csv", "topology.r"], None, None),
+        "driving_cycles_centred": (["leader.trace_csv", "topology.r"], None, None),
+        "paper_fig7_eb_centred": (["channel.per", "topology.r"], None, None),
         "latency_per0": (["gp.enabled", "topology.r", "channel.latency_s"], None, None),
         "safety_screen_centred": (["channel.per", "topology.r"], None, None),
         "safe_stop_check": (["controller.smpc.safe_stop", "channel.per", "topology.r"], None,

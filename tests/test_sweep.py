@@ -558,3 +558,83 @@ def test_study_in_python(tmp_path):
     assert len(merge(tmp_path)["runs"]) == 4
     with pytest.raises(ConfigError, match="platoon.wheels"):
         Study(name="py", axes=(("platoon.wheels", (4,)),))
+
+
+# -- submission order ---------------------------------------------------------------------------
+
+MIXED = """\
+[study]
+name = "mixed"
+trials = 2
+[base]
+gp.enabled = false
+[axes]
+duration_s = [1.0, 3.0]
+[[zip]]
+"controller.name" = ["linear", "smpc"]
+"platoon.n_vehicles" = [4, 3]
+"""
+
+
+def test_runs_are_submitted_longest_first_by_estimate_or_recorded_times(tmp_path):
+    from cosim.study.runner import estimated_cost, longest_first
+
+    specs = sorted(Study.from_toml(_write(tmp_path, MIXED)).runs(), key=lambda s: s.run_id)
+    order = longest_first(specs)
+    costs = [estimated_cost(s) for s in order]
+    assert costs == sorted(costs, reverse=True)
+    # 3 s x 3 vehicles x 5 (SMPC) first, 1 s x 4 linear vehicles last
+    assert costs[0] == 45.0 and costs[-1] == 4.0
+    # ties keep the run-id order
+    ties = [s.run_id for s in order if estimated_cost(s) == 45.0]
+    assert ties == sorted(ties)
+    # recorded times win; a run without one is scaled by the median recorded / estimate ratio
+    cheap = [s for s in specs if estimated_cost(s) == 4.0]
+    times = {s.run_id: estimated_cost(s) for s in specs}
+    times[cheap[0].run_id] = 1000.0
+    assert longest_first(specs, times)[0].run_id == cheap[0].run_id
+    times = {s.run_id: 2.0 * estimated_cost(s) for s in specs[1:]}
+    scaled = longest_first(specs, times)
+    assert [estimated_cost(s) for s in scaled] == sorted(costs, reverse=True)
+
+
+def test_order_from_a_runs_table_same_results_and_bad_tables_exit_2(tmp_path, capsys,
+                                                                     tiny_reference):
+    study, expected = tiny_reference
+    path = _write(tmp_path, TINY)
+    runs = tmp_path / "old_runs.csv"
+    ids = sorted(s.run_id for s in study.runs())
+    pd.DataFrame({"run_id": ids, "wall_time_s": range(len(ids))}).to_csv(runs, index=False)
+    out = tmp_path / "out"
+    assert _main(["sweep", str(path), "--out", str(out), "--jobs", "1", "--no-progress",
+                  "--order-from", str(runs)]) == 0
+    assert _deterministic(out) == expected
+    capsys.readouterr()
+    bad = tmp_path / "bad.csv"
+    bad.write_text("run_id,seconds\nabc,1\n")
+    code = _main(["sweep", str(path), "--out", str(tmp_path / "o2"), "--order-from", str(bad)])
+    _, err = capsys.readouterr()
+    assert code == 2 and "wall_time_s" in err and err.count("\n") == 1
+    code = _main(["sweep", str(path), "--out", str(tmp_path / "o3"),
+                  "--order-from", str(tmp_path / "none.csv")])
+    _, err = capsys.readouterr()
+    assert code == 2 and "none.csv" in err
+
+
+def test_the_study_benchmark_schedules_recorded_runs_and_names_bad_parts(tmp_path):
+    """``cosim bench study``'s schedule row: list scheduling on recorded times (no run)."""
+    from cosim.bench.study import makespan, report_markdown, run_benchmark
+
+    assert makespan([3.0, 3.0, 2.0, 2.0, 2.0], 2) == 7.0   # run-id order: 3+2+2 / 3+2
+    assert makespan([3.0, 3.0, 2.0, 2.0, 2.0], 1) == 12.0
+    runs = tmp_path / "out" / "runs.csv"
+    runs.parent.mkdir()
+    pd.DataFrame({"run_id": ["a", "b", "c", "d"], "wall_time_s": [1.0, 1.0, 1.0, 3.0]}).to_csv(
+        runs, index=False)
+    res = run_benchmark(parts="", schedule=str(runs), jobs=2)
+    sc = res["schedule"]
+    assert (sc["run_id_order_s"], sc["longest_first_s"], sc["lower_bound_s"]) == (4.0, 3.0, 3.0)
+    md = report_markdown(res)
+    assert "out/runs.csv" in md and "| longest first | 0.05 | +0.0% |" in md
+    with pytest.raises(ValueError, match="nope"):
+        run_benchmark(parts="nope")

@@ -1,4 +1,4 @@
-"""Benchmarks (``cosim bench engine | gp | mpc``). Timings live here, never in tests.
+"""Benchmarks (``cosim bench engine | gp | mpc | study``). Timings live here, never in tests.
 
 Each benchmark module offers ``run_benchmark(quick=False, ...) -> dict`` and
 ``report_markdown(result) -> str``; figures are medians, with ratios against a baseline
@@ -13,7 +13,7 @@ from pathlib import Path
 
 __all__ = ["run_bench", "BENCHMARKS"]
 
-BENCHMARKS = ("engine", "gp", "mpc")
+BENCHMARKS = ("engine", "gp", "mpc", "study")
 
 
 def run_bench(what: str, extra: Sequence[str] = (), out: str | None = None,

@@ -27,6 +27,15 @@ On stderr, one of (``progress``):
   printed every :data:`LINE_EVERY_FRACTION` of the runs to do (5 %, at least every run) or
   every :data:`LINE_EVERY_S` seconds (60 s), whichever comes first, and once at the end;
 * ``False``: nothing.
+
+Order
+-----
+The runs to do are submitted longest first (:func:`longest_first`), so no worker is left
+with a long run at the end while the others idle: by the wall times recorded in an earlier
+output of the same runs (``order_from``, e.g. that study's ``runs.csv``) where given, else
+by an estimate from the scenario (simulated time x vehicles, the SMPC weighted as five
+linear-baseline runs). Ties keep the sorted run-id order. The order changes only when parts
+are written, never what they contain.
 """
 
 from __future__ import annotations
@@ -65,7 +74,8 @@ from .store import (
     write_part,
 )
 
-__all__ = ["LINE_EVERY_FRACTION", "LINE_EVERY_S", "SweepReport", "execute", "run_study"]
+__all__ = ["LINE_EVERY_FRACTION", "LINE_EVERY_S", "SweepReport", "estimated_cost", "execute",
+           "longest_first", "read_run_times", "run_study"]
 
 LINE_EVERY_FRACTION = 0.05
 """Plain progress lines: one each time this fraction of the runs to do has finished."""
@@ -73,6 +83,72 @@ LINE_EVERY_S = 60.0
 """Plain progress lines: one at least this often (seconds), even without a finished run."""
 
 Progress = bool | Literal["bar", "lines"] | None
+
+
+# --------------------------------------------------------------------------------------------
+# Order of submission
+# --------------------------------------------------------------------------------------------
+
+SMPC_COST_FACTOR = 5.0
+"""Estimated cost of an SMPC run relative to a linear-baseline run of the same size."""
+
+
+def estimated_cost(spec: RunSpec) -> float:
+    """A run's relative cost estimate: simulated seconds x vehicles (x 5 for the SMPC)."""
+    sc = spec.scenario
+    factor = SMPC_COST_FACTOR if sc.controller.name == "smpc" else 1.0
+    return float(sc.duration_s) * sc.platoon.n_vehicles * factor
+
+
+def read_run_times(path: str | Path) -> dict[str, float]:
+    """Recorded wall times by run id from a study's runs table (``run_id``, ``wall_time_s``).
+
+    Raises
+    ------
+    ConfigError
+        The file is missing, unreadable or lacks one of the two columns (named).
+    """
+    import pandas as pd
+
+    p = Path(path)
+    try:
+        df = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"--order-from {path}: cannot read it ({exc})", "--order-from") \
+            from None
+    for col in ("run_id", "wall_time_s"):
+        if col not in df.columns:
+            raise ConfigError(f"--order-from {path}: no column {col!r} (expected a study's "
+                              "runs table)", "--order-from")
+    df = df[["run_id", "wall_time_s"]].dropna()
+    return {str(r): float(w) for r, w in zip(df["run_id"], df["wall_time_s"], strict=True) if w > 0}
+
+
+def longest_first(specs: Sequence[RunSpec],
+                  times: dict[str, float] | None = None) -> list[RunSpec]:
+    """``specs`` in the order to submit them: the longest expected run first.
+
+    Parameters
+    ----------
+    specs : sequence of RunSpec
+        The runs to do, in sorted run-id order (ties keep it).
+    times : dict, optional
+        Recorded wall times by run id (:func:`read_run_times`). Runs without one are
+        estimated (:func:`estimated_cost`), scaled to seconds by the median ratio of the
+        recorded times to the estimates of the runs that have one.
+
+    Returns
+    -------
+    list of RunSpec
+    """
+    est = [estimated_cost(s) for s in specs]
+    if times:
+        ratios = sorted(times[s.run_id] / e for s, e in zip(specs, est, strict=True)
+                        if s.run_id in times and e > 0)
+        scale = ratios[len(ratios) // 2] if ratios else 1.0
+        est = [times.get(s.run_id, e * scale) for s, e in zip(specs, est, strict=True)]
+    order = sorted(range(len(specs)), key=lambda i: -est[i])
+    return [specs[i] for i in order]
 
 
 # --------------------------------------------------------------------------------------------
@@ -378,7 +454,8 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
               jobs: int | None = None, shard: tuple[int, int] | str | None = None,
               progress: Progress = None, *, retry_failed: bool = False,
               max_restarts: int = 3, max_pending: int | None = None,
-              runs: Sequence[RunSpec] | None = None) -> SweepReport:
+              runs: Sequence[RunSpec] | None = None,
+              run_times: dict[str, float] | None = None) -> SweepReport:
     """Run a study's missing runs and write one part per run into ``out_dir/parts``.
 
     Every expanded scenario is validated before anything runs. Runs whose part is present are
@@ -411,6 +488,8 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
         for a given executor).
     runs : sequence of RunSpec, optional
         The study's expanded runs, when already at hand (default: ``study.runs()``).
+    run_times : dict, optional
+        Recorded wall times by run id, for the submission order (:func:`longest_first`).
 
     Returns
     -------
@@ -436,13 +515,14 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
     selected = select_shard(specs, shard)
     report = SweepReport(name=study.name, out_dir=out, total=len(specs),
                          selected=len(selected))
-    todo: deque[RunSpec] = deque()
+    missing: list[RunSpec] = []
     for spec in selected:
         status = part_status(parts, spec.run_id)
         if status == "ok" or (status == "failed" and not retry_failed):
             report.skipped += 1
         else:
-            todo.append(spec)
+            missing.append(spec)
+    todo: deque[RunSpec] = deque(longest_first(missing, run_times))
 
     owned = executor is None
     if owned:

@@ -1,0 +1,222 @@
+"""Study-scale benchmark: the Fig. 7 study's wall time from a stratified sample, the follower
+tick's study-wide median and p95, the cost of a 50-vehicle platoon and the memory of a long run.
+
+Rows (each measured in this benchmark's processes; timings never go in tests):
+
+* **Fig. 7 sample**: one trial (trial 0) of every (PER, r) cell of ``paper_fig7_eb`` (63 runs),
+  run on ``jobs`` worker processes, submitted longest first
+  (:func:`cosim.study.runner.longest_first`, by the estimate); the study's wall time is
+  estimated as the sample's makespan x 20 (trials).
+  Every run's per-follower tick times (``update`` + branch-and-bound) are pooled for the
+  study-wide median and p95.
+* **Three runs**: PER 0.6, r = 9; PER 0, r = 1; the linear baseline (PER 0, r = 1), 60 s each,
+  median of ``repeats`` in this process.
+* **Vehicles**: r = 3, PER 0.3, 60 s, 10 vs 50 vehicles in this process (median of ``repeats``);
+  the ratio 50 / 10 (linear in vehicles: 5).
+* **Memory**: peak RSS of one fresh process running a 60 s and a 600 s run (PER 0.3, r = 3);
+  the ratio (flat: 1).
+* **Schedule** (no run): the makespan of a recorded study on ``jobs`` workers, its runs submitted
+  in run-id order vs longest first, simulated from a runs table's recorded wall times
+  (``schedule=<runs.csv>``).
+
+Run ``cosim bench study`` (options ``-o jobs=2 -o repeats=3 -o schedule=out/x/runs.csv
+-o parts=sample,runs,vehicles,memory``).
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+__all__ = ["run_benchmark", "report_markdown", "makespan", "FIG7_PER", "FIG7_R"]
+
+FIG7_PER = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+FIG7_R = tuple(range(1, 10))
+FIG7_TRIALS = 20
+PARTS = ("sample", "runs", "vehicles", "memory")
+
+RUNS = (
+    ("smpc, PER 0.6, r = 9", {"controller.name": "smpc", "channel.per": 0.6, "topology.r": 9}),
+    ("smpc, PER 0, r = 1", {"controller.name": "smpc", "channel.per": 0.0, "topology.r": 1}),
+    ("linear, PER 0, r = 1", {"controller.name": "linear", "channel.per": 0.0,
+                              "topology.r": 1}),
+)
+
+_RSS_SNIPPET = """
+import json, resource, sys, time
+from cosim.config import Scenario
+from cosim.simulate import run
+sc = Scenario().with_overrides(json.loads(sys.argv[1]))
+t0 = time.perf_counter()
+run(sc)
+wall = time.perf_counter() - t0
+print(json.dumps({"wall_s": wall, "peak_rss_mib": resource.getrusage(
+    resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+"""
+
+
+def makespan(durations: list[float], workers: int) -> float:
+    """Wall time of list scheduling: each run, in the given order, goes to the first free worker."""
+    free = [0.0] * max(int(workers), 1)
+    heapq.heapify(free)
+    end = 0.0
+    for d in durations:
+        start = heapq.heappop(free)
+        heapq.heappush(free, start + d)
+        end = max(end, start + d)
+    return end
+
+
+def _one_run(overrides: dict[str, Any]) -> dict[str, Any]:
+    """Run one scenario (in a worker); its wall time and follower tick times."""
+    from ..config import Scenario
+    from ..simulate import run
+
+    sc = Scenario().with_overrides(overrides)
+    t0 = time.perf_counter()
+    r = run(sc)
+    wall = time.perf_counter() - t0
+    ticks = np.asarray(r.trace.solve_time_s)[:, 1:]
+    return {"wall_s": wall, "ticks_s": ticks[ticks > 0].astype(np.float32)}
+
+
+def _sample(jobs: int) -> dict[str, Any]:
+    from ..config import Scenario
+    from ..study.runner import estimated_cost, longest_first
+    from ..study.spec import RunSpec
+
+    cells = [{"controller.name": "smpc", "channel.per": p, "topology.r": r, "trial": 0}
+             for p in FIG7_PER for r in FIG7_R]
+    specs = [RunSpec(run_id=f"{i:04d}", overrides=c, trial=0,
+                     scenario=Scenario().with_overrides(c)) for i, c in enumerate(cells)]
+    order = longest_first(specs)
+    assert {estimated_cost(s) for s in order}  # every cell has an estimate
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=jobs) as ex:
+        outs = list(ex.map(_one_run, [s.overrides for s in order]))
+    wall = time.perf_counter() - t0
+    walls = [o["wall_s"] for o in outs]
+    ticks = np.concatenate([o["ticks_s"] for o in outs]).astype(float)
+    return {"runs": len(cells), "jobs": jobs, "makespan_s": wall,
+            "study_estimate_min": wall * FIG7_TRIALS / 60.0,
+            "run_median_s": statistics.median(walls), "run_mean_s": statistics.fmean(walls),
+            "run_p95_s": float(np.percentile(walls, 95)), "run_max_s": max(walls),
+            "ticks": int(ticks.size), "tick_median_ms": float(np.median(ticks) * 1e3),
+            "tick_p95_ms": float(np.percentile(ticks, 95) * 1e3),
+            "tick_p99_ms": float(np.percentile(ticks, 99) * 1e3)}
+
+
+def _median_wall(overrides: dict[str, Any], repeats: int) -> float:
+    return statistics.median(_one_run(overrides)["wall_s"] for _ in range(repeats))
+
+
+def _memory() -> list[dict[str, Any]]:
+    rows = []
+    for duration in (60.0, 600.0):
+        ov = {"controller.name": "smpc", "channel.per": 0.3, "topology.r": 3,
+              "duration_s": duration}
+        out = subprocess.run([sys.executable, "-c", _RSS_SNIPPET, json.dumps(ov)],
+                             capture_output=True, text=True, check=True)
+        rows.append({"duration_s": duration, **json.loads(out.stdout.strip().splitlines()[-1])})
+    return rows
+
+
+def _schedule(path: str, jobs: int) -> dict[str, Any]:
+    from ..study.runner import read_run_times
+
+    times = read_run_times(path)
+    by_id = [times[k] for k in sorted(times)]
+    longest = sorted(by_id, reverse=True)
+    return {"path": os.path.basename(os.path.dirname(os.path.abspath(path))) + "/"
+            + os.path.basename(path), "runs": len(by_id), "jobs": jobs,
+            "cpu_s": sum(by_id), "run_id_order_s": makespan(by_id, jobs),
+            "longest_first_s": makespan(longest, jobs),
+            "lower_bound_s": max(sum(by_id) / jobs, max(by_id, default=0.0))}
+
+
+def run_benchmark(quick: bool = False, jobs: int | str = 2, repeats: int | str = 3,
+                  schedule: str = "", parts: str = ",".join(PARTS)) -> dict:
+    """Measure the chosen parts (see the module docstring)."""
+    jobs = int(jobs)
+    repeats = 1 if quick else int(repeats)
+    chosen = [p for p in parts.split(",") if p]
+    unknown = [p for p in chosen if p not in PARTS]
+    if unknown:
+        raise ValueError(f"parts: unknown {unknown}; known: {', '.join(PARTS)}")
+    res: dict[str, Any] = {"python": platform.python_version(), "machine": platform.machine(),
+                           "cpus": os.cpu_count(), "jobs": jobs, "repeats": repeats}
+    if schedule:
+        res["schedule"] = _schedule(schedule, jobs)
+    if "sample" in chosen:
+        res["sample"] = _sample(jobs)
+    if "runs" in chosen:
+        res["runs"] = [{"case": label, "median_s": _median_wall(ov, repeats)}
+                       for label, ov in RUNS]
+    if "vehicles" in chosen:
+        base = {"controller.name": "smpc", "channel.per": 0.3, "topology.r": 3}
+        w10 = _median_wall({**base, "platoon.n_vehicles": 10}, repeats)
+        w50 = _median_wall({**base, "platoon.n_vehicles": 50}, repeats)
+        res["vehicles"] = {"n10_s": w10, "n50_s": w50, "ratio": w50 / w10}
+    if "memory" in chosen:
+        res["memory"] = _memory()
+    return res
+
+
+def report_markdown(result: dict) -> str:
+    lines = ["## Study scale (`cosim bench study`)", "",
+             f"Python {result['python']} on {result['machine']}, {result['cpus']} CPUs; "
+             f"{result['jobs']} worker processes; medians of {result['repeats']}.", ""]
+    s = result.get("sample")
+    if s:
+        lines += ["| Fig. 7 stratified sample (trial 0 of each of the 63 cells) | value |",
+                  "|---|---:|",
+                  f"| sample makespan ({s['jobs']} workers) [s] | {s['makespan_s']:.1f} |",
+                  f"| estimated study wall time (x {FIG7_TRIALS}) [min] | "
+                  f"{s['study_estimate_min']:.1f} |",
+                  f"| run wall median / mean / p95 / max [s] | {s['run_median_s']:.2f} / "
+                  f"{s['run_mean_s']:.2f} / {s['run_p95_s']:.2f} / {s['run_max_s']:.2f} |",
+                  f"| follower ticks (update + B&B), pooled | {s['ticks']} |",
+                  f"| tick median / p95 / p99 [ms] | {s['tick_median_ms']:.3f} / "
+                  f"{s['tick_p95_ms']:.3f} / {s['tick_p99_ms']:.3f} |", ""]
+    if result.get("runs"):
+        lines += ["| run (60 s, 10 vehicles) | median wall [s] |", "|---|---:|"]
+        lines += [f"| {r['case']} | {r['median_s']:.2f} |" for r in result["runs"]]
+        lines.append("")
+    v = result.get("vehicles")
+    if v:
+        lines += ["| vehicles (r = 3, PER 0.3, 60 s) | median wall [s] |", "|---|---:|",
+                  f"| 10 | {v['n10_s']:.2f} |", f"| 50 | {v['n50_s']:.2f} |",
+                  f"| ratio 50 / 10 | {v['ratio']:.2f} |", ""]
+    m = result.get("memory")
+    if m:
+        lines += ["| run (r = 3, PER 0.3), fresh process | wall [s] | peak RSS [MiB] |",
+                  "|---|---:|---:|"]
+        lines += [f"| {r['duration_s']:.0f} s | {r['wall_s']:.1f} | {r['peak_rss_mib']:.0f} |"
+                  for r in m]
+        if len(m) == 2:
+            lines.append(f"| ratio 600 s / 60 s | | "
+                         f"{m[1]['peak_rss_mib'] / m[0]['peak_rss_mib']:.2f} |")
+        lines.append("")
+    sc = result.get("schedule")
+    if sc:
+        lines += [f"Schedule of the recorded runs `{sc['path']}` ({sc['runs']} runs, "
+                  f"{sc['cpu_s'] / 60:.1f} CPU-min) on {sc['jobs']} workers, simulated from the "
+                  "recorded wall times:", "",
+                  "| order | makespan [min] | over the lower bound |", "|---|---:|---:|"]
+        lb = sc["lower_bound_s"]
+        for label, key in (("run-id order (before)", "run_id_order_s"),
+                           ("longest first", "longest_first_s")):
+            lines.append(f"| {label} | {sc[key] / 60:.2f} | {sc[key] / lb - 1:+.1%} |")
+        lines.append(f"| lower bound max(CPU / workers, longest run) | {lb / 60:.2f} | |")
+        lines.append("")
+    return "\n".join(lines)
