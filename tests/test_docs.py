@@ -123,6 +123,7 @@ def test_shell_examples_name_what_exists(path, words):
         except ConfigError as exc:
             pytest.fail(f"{path.name}: `--set {text}`: {exc}")
     for w in words[2:]:
+        w = w.partition("=")[2] if "=" in w else w  # `-o schedule=out/x/runs.csv`: the value
         if w.endswith((".toml", ".csv", ".py")) and not _is_placeholder(w):
             assert (REPO / w).is_file(), f"{path.name}: {w} does not exist"
         elif w.startswith(("studies/", "topologies/", "docs/")):
