@@ -20,7 +20,9 @@ Rows (each measured in this benchmark's processes; timings never go in tests):
   (``schedule=<runs.csv>``).
 
 Run ``cosim bench study`` (options ``-o jobs=2 -o repeats=3 -o schedule=out/x/runs.csv
--o parts=sample,runs,vehicles,memory``).
+-o parts=sample,runs,vehicles,memory -o set="KEY=VALUE;KEY=VALUE"``); ``set`` applies scenario
+overrides to every measured run (e.g. ``controller.smpc.node_solver=daqp``), for an A/B of a
+lever against the defaults.
 """
 
 from __future__ import annotations
@@ -87,15 +89,28 @@ def _one_run(overrides: dict[str, Any]) -> dict[str, Any]:
     r = run(sc)
     wall = time.perf_counter() - t0
     ticks = np.asarray(r.trace.solve_time_s)[:, 1:]
-    return {"wall_s": wall, "ticks_s": ticks[ticks > 0].astype(np.float32)}
+    m = r.tables()["metrics"]
+    tot = m[m.vehicle.astype(str) == "all"].set_index("metric").value
+    return {"wall_s": wall, "ticks_s": ticks[ticks > 0].astype(np.float32),
+            "eb_s": float(tot.get("eb_duration_s", np.nan)),
+            "collisions": float(tot.get("collisions", np.nan))}
 
 
-def _sample(jobs: int) -> dict[str, Any]:
+def _overrides(text: str) -> dict[str, Any]:
+    """``"k=v;k=v"`` -> overrides, each checked against the schema (a bad key raises)."""
+    from ..config import Scenario, parse_override
+
+    out = dict(parse_override(t.strip()) for t in text.split(";") if t.strip())
+    Scenario().with_overrides(out)
+    return out
+
+
+def _sample(jobs: int, extra: dict[str, Any]) -> dict[str, Any]:
     from ..config import Scenario
     from ..study.runner import estimated_cost, longest_first
     from ..study.spec import RunSpec
 
-    cells = [{"controller.name": "smpc", "channel.per": p, "topology.r": r, "trial": 0}
+    cells = [{"controller.name": "smpc", "channel.per": p, "topology.r": r, "trial": 0, **extra}
              for p in FIG7_PER for r in FIG7_R]
     specs = [RunSpec(run_id=f"{i:04d}", overrides=c, trial=0,
                      scenario=Scenario().with_overrides(c)) for i, c in enumerate(cells)]
@@ -106,6 +121,8 @@ def _sample(jobs: int) -> dict[str, Any]:
         outs = list(ex.map(_one_run, [s.overrides for s in order]))
     wall = time.perf_counter() - t0
     walls = [o["wall_s"] for o in outs]
+    outcome = {tuple(s.overrides[k] for k in ("channel.per", "topology.r")):
+               (o["eb_s"], o["collisions"]) for s, o in zip(order, outs, strict=True)}
     ticks = np.concatenate([o["ticks_s"] for o in outs]).astype(float)
     return {"runs": len(cells), "jobs": jobs, "makespan_s": wall,
             "study_estimate_min": wall * FIG7_TRIALS / 60.0,
@@ -113,18 +130,21 @@ def _sample(jobs: int) -> dict[str, Any]:
             "run_p95_s": float(np.percentile(walls, 95)), "run_max_s": max(walls),
             "ticks": int(ticks.size), "tick_median_ms": float(np.median(ticks) * 1e3),
             "tick_p95_ms": float(np.percentile(ticks, 95) * 1e3),
-            "tick_p99_ms": float(np.percentile(ticks, 99) * 1e3)}
+            "tick_p99_ms": float(np.percentile(ticks, 99) * 1e3),
+            "eb_total_s": float(sum(v[0] for v in outcome.values())),
+            "collisions": float(sum(v[1] for v in outcome.values())),
+            "outcome": {f"{k[0]:g}/{k[1]}": v for k, v in sorted(outcome.items())}}
 
 
 def _median_wall(overrides: dict[str, Any], repeats: int) -> float:
     return statistics.median(_one_run(overrides)["wall_s"] for _ in range(repeats))
 
 
-def _memory() -> list[dict[str, Any]]:
+def _memory(extra: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for duration in (60.0, 600.0):
         ov = {"controller.name": "smpc", "channel.per": 0.3, "topology.r": 3,
-              "duration_s": duration}
+              "duration_s": duration, **extra}
         out = subprocess.run([sys.executable, "-c", _RSS_SNIPPET, json.dumps(ov)],
                              capture_output=True, text=True, check=True)
         rows.append({"duration_s": duration, **json.loads(out.stdout.strip().splitlines()[-1])})
@@ -145,8 +165,9 @@ def _schedule(path: str, jobs: int) -> dict[str, Any]:
 
 
 def run_benchmark(quick: bool = False, jobs: int | str = 2, repeats: int | str = 3,
-                  schedule: str = "", parts: str = ",".join(PARTS)) -> dict:
+                  schedule: str = "", parts: str = ",".join(PARTS), set: str = "") -> dict:
     """Measure the chosen parts (see the module docstring)."""
+    extra = _overrides(set)
     jobs = int(jobs)
     repeats = 1 if quick else int(repeats)
     chosen = [p for p in parts.split(",") if p]
@@ -154,28 +175,31 @@ def run_benchmark(quick: bool = False, jobs: int | str = 2, repeats: int | str =
     if unknown:
         raise ValueError(f"parts: unknown {unknown}; known: {', '.join(PARTS)}")
     res: dict[str, Any] = {"python": platform.python_version(), "machine": platform.machine(),
-                           "cpus": os.cpu_count(), "jobs": jobs, "repeats": repeats}
+                           "cpus": os.cpu_count(), "jobs": jobs, "repeats": repeats,
+                           "overrides": extra}
     if schedule:
         res["schedule"] = _schedule(schedule, jobs)
     if "sample" in chosen:
-        res["sample"] = _sample(jobs)
+        res["sample"] = _sample(jobs, extra)
     if "runs" in chosen:
-        res["runs"] = [{"case": label, "median_s": _median_wall(ov, repeats)}
+        res["runs"] = [{"case": label, "median_s": _median_wall({**ov, **extra}, repeats)}
                        for label, ov in RUNS]
     if "vehicles" in chosen:
-        base = {"controller.name": "smpc", "channel.per": 0.3, "topology.r": 3}
+        base = {"controller.name": "smpc", "channel.per": 0.3, "topology.r": 3, **extra}
         w10 = _median_wall({**base, "platoon.n_vehicles": 10}, repeats)
         w50 = _median_wall({**base, "platoon.n_vehicles": 50}, repeats)
         res["vehicles"] = {"n10_s": w10, "n50_s": w50, "ratio": w50 / w10}
     if "memory" in chosen:
-        res["memory"] = _memory()
+        res["memory"] = _memory(extra)
     return res
 
 
 def report_markdown(result: dict) -> str:
     lines = ["## Study scale (`cosim bench study`)", "",
              f"Python {result['python']} on {result['machine']}, {result['cpus']} CPUs; "
-             f"{result['jobs']} worker processes; medians of {result['repeats']}.", ""]
+             f"{result['jobs']} worker processes; medians of {result['repeats']}"
+             + ("; overrides " + ", ".join(f"`{k} = {v}`" for k, v in result["overrides"].items())
+                if result.get("overrides") else "") + ".", ""]
     s = result.get("sample")
     if s:
         lines += ["| Fig. 7 stratified sample (trial 0 of each of the 63 cells) | value |",
@@ -187,7 +211,9 @@ def report_markdown(result: dict) -> str:
                   f"{s['run_mean_s']:.2f} / {s['run_p95_s']:.2f} / {s['run_max_s']:.2f} |",
                   f"| follower ticks (update + B&B), pooled | {s['ticks']} |",
                   f"| tick median / p95 / p99 [ms] | {s['tick_median_ms']:.3f} / "
-                  f"{s['tick_p95_ms']:.3f} / {s['tick_p99_ms']:.3f} |", ""]
+                  f"{s['tick_p95_ms']:.3f} / {s['tick_p99_ms']:.3f} |",
+                  f"| sample outcome: EB summed over the 63 runs [s], collisions | "
+                  f"{s['eb_total_s']:.1f}, {s['collisions']:g} |", ""]
     if result.get("runs"):
         lines += ["| run (60 s, 10 vehicles) | median wall [s] |", "|---|---:|"]
         lines += [f"| {r['case']} | {r['median_s']:.2f} |" for r in result["runs"]]
