@@ -284,6 +284,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                    help="a runs table (runs.csv) of an earlier output of these runs: submit "
                    "them longest first by its recorded wall times (default: by an estimate "
                    "from each scenario)")
+    s.add_argument("--no-replicas", action="store_true",
+                   help="run every run, also those that would be replicas of a "
+                   "seed-independent run (default: replicate them; docs/sweep.md)")
     s.add_argument("--retry-failed", action="store_true",
                    help="rerun runs that failed before (default: a failure part counts as "
                    "done)")
@@ -344,7 +347,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         return 0
     progress = False if args.no_progress else None
     common = {"shard": shard, "progress": progress, "retry_failed": args.retry_failed,
-              "max_restarts": args.max_restarts, "runs": specs, "run_times": run_times}
+              "max_restarts": args.max_restarts, "runs": specs, "run_times": run_times,
+              "replicas": not args.no_replicas}
     if args.dask or args.dask_local:
         client = _dask_client(args.dask, args.jobs)
         try:

@@ -121,14 +121,14 @@ class Simulation:
                               "standing start with platoon.standstill_m = 0), so the run would "
                               "end before its first tick", "collision.action")
         self._end_us: int | None = None
+        self._streams: list[tuple[np.random.Generator, dict]] = []
 
         # links, with their keyed streams
         self.links: list[Link] = []
         self.out_links: list[list[Link]] = [[] for _ in range(n)]
         for s, r in sorted(self.graph.edges):
             link = make_link(sc.channel, s, r, self.graph.edges[s, r],
-                             rng.stream(sc.seed, sc.trial, "loss", s, r),
-                             rng.stream(sc.seed, sc.trial, "latency", s, r),
+                             self._stream("loss", s, r), self._stream("latency", s, r),
                              distance_m=float(abs(x0[s] - x0[r])))
             self.links.append(link)
             self.out_links[s].append(link)
@@ -153,7 +153,7 @@ class Simulation:
         controllers = [make_controller(sc, i, known[i], self.profile) for i in range(n)]
         self.vehicles = [
             Vehicle(vehicle=i, sensor=make_sensor(sc, self.plant, i,
-                                                  rng.stream(sc.seed, sc.trial, "sensor", i)),
+                                                  self._stream("sensor", i)),
                     estimator=Estimator(i, known[i], predictor, controllers[i].belief_mode,
                                         length_m=pl.length_m,
                                         speed_noise_std_mps=sc.sensor.range_rate_noise_std_mps),
@@ -199,7 +199,7 @@ class Simulation:
         if not self.out_links[i] and not self.sc.output.predictions:
             return
         tm = self.sc.timing
-        jitter = rng.stream(self.sc.seed, self.sc.trial, "jitter", i)
+        jitter = self._stream("jitter", i)
         phase_us = self.offset_us
         if tm.beacon_phase == "random":
             phase_us += self._quantise(jitter.random() * self.beacon_us) % self.beacon_us
@@ -253,6 +253,18 @@ class Simulation:
                 ev = PhasedTimeout(env, lat, DELIVERY, pkt)
                 ev.callbacks.append(self.vehicles[link.receiver].estimator.table.deliver_event)
 
+    def _stream(self, kind: str, sender: int = 0, receiver: int = 0) -> np.random.Generator:
+        """A keyed stream of this run (:func:`cosim.rng.stream`), kept with its initial state."""
+        g = rng.stream(self.sc.seed, self.sc.trial, kind, sender, receiver)
+        self._streams.append((g, g.bit_generator.state))
+        return g
+
+    def seed_independent(self) -> bool:
+        """True when no keyed stream of the run has drawn a number (so far): the seed and the
+        trial enter a run only through its streams, so such a run's outputs are those of any
+        other seed and trial (the study runner replicates it instead of rerunning it)."""
+        return all(g.bit_generator.state == s0 for g, s0 in self._streams)
+
     # -- run -------------------------------------------------------------------------------
 
     def run(self) -> RunTrace:
@@ -276,4 +288,5 @@ class Simulation:
             t_s=np.arange(n_ticks) * self.step_us / US_PER_S, plant=self.plant,
             stale=np.array([veh.estimator.table.stale for veh in self.vehicles]),
             gp_fits=self.gp_fits.fits, gp_failures=self.gp_fits.failures, wall_time_s=wall,
-            events=_events_scheduled(env), ended_at_s=ended_at_s, end_cause=cause)
+            events=_events_scheduled(env), ended_at_s=ended_at_s, end_cause=cause,
+            seed_independent=self.seed_independent())

@@ -146,6 +146,7 @@ class RunResult:
             "seed": sc.seed,
             "trial": sc.trial,
             "end": {"ended_at_s": tr.ended_at_s, "cause": tr.end_cause},
+            "seed_independent": bool(tr.seed_independent),
             "versions": dict(versions()),
             "timing": {"wall_time_s": tr.wall_time_s, "simpy_events": tr.events,
                        "events_per_s": tr.events / tr.wall_time_s if tr.wall_time_s else None,

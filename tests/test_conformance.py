@@ -116,7 +116,8 @@ def check_loss_model(entry: Entry, params: Section, n: int = 4000) -> None:
     proc = make()
     assert isinstance(proc, LossProcess), entry.name
     d = proc.draws_per_packet
-    assert isinstance(d, int) and d >= 1, "column 0 decides the loss"
+    # column 0 decides the loss; only a model that never loses may draw nothing
+    assert isinstance(d, int) and (d >= 1 or proc.stationary_per == 0.0), "column 0 decides"
     u = np.random.default_rng(7).random((n, d))
     lost = proc.lost_block(u)
     assert isinstance(lost, np.ndarray) and lost.dtype == np.bool_ and lost.shape == (n,)

@@ -155,7 +155,10 @@ def test_jobs_1_jobs_2_and_dask_give_identical_merged_results(tmp_path, tiny_ref
     runs = merged["runs"]
     assert list(runs.columns) == ["run_id", "channel.per", "topology.r", "trial", "status",
                                   "error_type", "error", "wall_time_s"]
-    assert (runs.status == "ok").all() and (runs.wall_time_s > 0).all()
+    assert (runs.status == "ok").all()
+    # PER 0 draws nothing: one trial per cell ran, the other is its replica (wall time 0)
+    assert report.replicated == 2 and (runs.wall_time_s == 0).sum() == 2
+    assert ((runs.wall_time_s > 0) | (runs["channel.per"] == 0.0)).all()
 
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(processes=False, n_workers=1, threads_per_worker=2,
@@ -638,3 +641,100 @@ def test_the_study_benchmark_schedules_recorded_runs_and_names_bad_parts(tmp_pat
     assert "out/runs.csv" in md and "| longest first | 0.05 | +0.0% |" in md
     with pytest.raises(ValueError, match="nope"):
         run_benchmark(parts="nope")
+
+
+# -- replicas of seed-independent runs ----------------------------------------------------------
+
+DETERMINISTIC = """\
+[study]
+name = "det"
+trials = 3
+""" + FAST_BASE.format(duration=2.0) + """\
+[axes]
+"channel.per" = [0.0, 0.2]
+"topology.r" = [1, 2]
+"""
+
+
+def test_seed_independent_runs_are_replicated_bit_identically(tmp_path, capsys):
+    """PER 0 with an exact sensor draws nothing: one run per cell, the other trials replicas;
+    the merged tables equal those of running everything, resuming replicates too."""
+    path = _write(tmp_path, DETERMINISTIC)
+    study = Study.from_toml(path)
+    full = run_study(study, tmp_path / "full", jobs=1, progress=False, replicas=False)
+    assert (full.ok, full.replicated) == (12, 0)
+    # with 2 workers too: a run waits while its group's first run is in flight
+    rep = run_study(study, tmp_path / "rep", jobs=2, progress=False)
+    # PER 0: 2 cells x (3 trials - 1) replicas; PER 0.2 draws its losses: no replica
+    assert (rep.ok, rep.replicated, rep.complete) == (12, 4, True)
+    merge(tmp_path / "full")
+    merge(tmp_path / "rep")
+    assert _deterministic(tmp_path / "rep") == _deterministic(tmp_path / "full")
+    runs = pd.read_csv(tmp_path / "rep" / "runs.csv")
+    assert (runs.wall_time_s == 0).sum() == 4
+    assert set(runs[runs.wall_time_s == 0]["channel.per"]) == {0.0}
+    import json
+    for d in (tmp_path / "rep" / "parts").iterdir():
+        info = json.loads((d / "run.json").read_text())
+        man = info["manifest"]
+        assert man["trial"] == info["trial"] and man["config"]["trial"] == info["trial"]
+        assert man["seed_independent"] == (man["config"]["channel"]["per"] == 0.0)
+        if "replica_of" in man:
+            assert info["wall_time_s"] == 0.0 and man["replica_of"] != info["run_id"]
+    # a resumed sweep replicates from a finished part of an earlier call
+    parts = tmp_path / "rep" / "parts"
+    replicas = [d for d in parts.iterdir()
+                if "replica_of" in json.loads((d / "run.json").read_text())["manifest"]]
+    import shutil
+    for d in replicas[:2]:
+        shutil.rmtree(d)
+    again = run_study(study, tmp_path / "rep", jobs=1, progress=False)
+    assert (again.skipped, again.ok, again.replicated) == (10, 2, 2)
+    merge(tmp_path / "rep")
+    assert _deterministic(tmp_path / "rep") == _deterministic(tmp_path / "full")
+    # the command line: --no-replicas runs everything
+    out = tmp_path / "cli"
+    assert _main(["sweep", str(path), "--out", str(out), "--jobs", "1", "--no-progress",
+                  "--no-replicas"]) == 0
+    assert "replicas" not in capsys.readouterr().out
+    assert _main(["sweep", str(path), "--out", str(tmp_path / "cli2"), "--jobs", "1",
+                  "--no-progress"]) == 0
+    assert "4 of them replicas of seed-independent runs" in capsys.readouterr().out
+
+
+def test_seed_independence_is_what_the_streams_say():
+    """A run is seed-independent exactly when none of its keyed streams drew: ideal links and
+    an exact sensor; any loss, sensor noise, random latency or beacon phase draws."""
+    from cosim.simulate import run
+
+    base = {"duration_s": 2.0, "controller.name": "linear", "gp.enabled": False,
+            "topology.r": 2}
+    cases = [({}, True), ({"channel.per": 0.1}, False),
+             ({"sensor.gap_noise_std_m": 0.05}, False), ({"sensor.dropout_prob": 0.1}, False),
+             ({"timing.beacon_phase": "random"}, False),
+             ({"channel.latency_model": "exponential"}, False)]
+    for extra, expected in cases:
+        r = run(Scenario().with_overrides({**base, **extra}))
+        assert r.manifest()["seed_independent"] is expected, extra
+    # and a seed-independent run is the same for another seed and trial
+    a = run(Scenario().with_overrides(base))
+    b = run(Scenario().with_overrides({**base, "seed": 99, "trial": 7}))
+    assert a.metrics.equals(b.metrics)
+    assert a.tables()["timeseries"].equals(b.tables()["timeseries"])
+
+
+def test_only_the_engine_creates_keyed_streams():
+    """The proof behind replicas: the seed and trial reach a run only through the engine's
+    keyed streams (no other module calls ``rng.stream`` or makes its own generator)."""
+    import re
+
+    root = Path(__file__).resolve().parents[1] / "cosim"
+    callers = set()
+    for f in root.rglob("*.py"):
+        text = f.read_text()
+        if f.parts[-2] == "bench" or f.name == "rng.py":
+            continue
+        if re.search(r"rng\.stream\(|default_rng\(|np\.random\.(seed|rand|normal|random)\(",
+                     text):
+            callers.add(f.relative_to(root).as_posix())
+    assert callers == {"engine.py"}

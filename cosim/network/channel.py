@@ -40,10 +40,12 @@ and the attribute.
 
 Common random numbers: every model consumes a fixed number of uniforms per packet
 (``draws_per_packet``) from the link's own streams whatever its state, and column 0 of the
-loss draws decides the loss (lost when below the loss probability). Adding a link, a model or
-a vehicle therefore never shifts another link's draws, and for one seed the packets lost at a
-lower PER are a subset of those lost at a higher PER. The draws are taken in blocks and each
-block's losses and latencies are computed at once, so :meth:`Link.transmit` is a list lookup.
+loss draws decides the loss (lost when below the loss probability); the one exception is a
+loss model that never loses (an i.i.d. link at PER 0), which draws nothing. Adding a link, a
+model or a vehicle therefore never shifts another link's draws, and for one seed the packets
+lost at a lower PER are a subset of those lost at a higher PER. The draws are taken in blocks
+and each block's losses and latencies are computed at once, so :meth:`Link.transmit` is a list
+lookup.
 """
 
 from __future__ import annotations
@@ -234,12 +236,23 @@ def _to_us(latency_s: np.ndarray) -> np.ndarray:
 
 @dataclass(slots=True)
 class BernoulliLoss:
-    """i.i.d. loss with probability ``per`` (the paper's channel; also the distance model)."""
+    """i.i.d. loss with probability ``per`` (the paper's channel; also the distance model).
+
+    A link with ``per = 0`` never loses a packet and draws nothing (``draws_per_packet = 0``):
+    a run whose links and sensors draw nothing does not depend on its seed or trial, which the
+    study runner uses (``cosim.study.runner``, replicas).
+    """
 
     per: float
     draws_per_packet: int = 1
 
+    def __post_init__(self) -> None:
+        if self.per <= 0.0:
+            self.draws_per_packet = 0
+
     def lost_block(self, u: np.ndarray) -> np.ndarray:
+        if not self.draws_per_packet:
+            return np.zeros(len(u), dtype=bool)
         return u[:, 0] < self.per
 
     @property

@@ -83,6 +83,7 @@ class RunTrace:
     sensed_gap_m: np.ndarray | None = None           # (K, n) range-sensor gap, NaN = none
     sensed_range_rate_mps: np.ndarray | None = None  # (K, n)
     eb_safe_stop: np.ndarray | None = None  # (K, n) bool: EB entered by the safe-stop check
+    seed_independent: bool = False  # no keyed stream drew a number (see Engine.seed_independent)
 
 
 def packet_array(rows: list[tuple[int, int, int, int, int]]) -> np.ndarray:
@@ -167,7 +168,7 @@ class Recorder:
 
     def trace(self, t_s: np.ndarray, plant, stale: np.ndarray, gp_fits: int, gp_failures: int,
               wall_time_s: float, events: int, ended_at_s: float,
-              end_cause: str = "duration") -> RunTrace:
+              end_cause: str = "duration", seed_independent: bool = False) -> RunTrace:
         """The finished trace (with the plant's collision and gap tracking), truncated to the
         ``len(t_s)`` ticks simulated (fewer than preallocated when the run ended early)."""
         k = len(t_s)
@@ -191,4 +192,4 @@ class Recorder:
             wall_time_s=wall_time_s, events=events, predictions=self.prediction_rows,
             sensed_gap_m=cut(self.sensed_gap_m),
             sensed_range_rate_mps=cut(self.sensed_range_rate_mps),
-            eb_safe_stop=cut(self.eb_safe_stop))
+            eb_safe_stop=cut(self.eb_safe_stop), seed_independent=bool(seed_independent))

@@ -17,7 +17,8 @@ A :class:`Sensor` is asked for a :class:`Measurement` at every control tick of i
 Noise and dropouts are drawn from the vehicle's keyed ``sensor`` stream
 (:func:`cosim.rng.stream`), a fixed three draws per update (one uniform for the dropout, two
 standard normals for the noise) whatever the outcome, so that runs differing only in a sensor
-setting see the same random numbers (common random numbers).
+setting see the same random numbers (common random numbers). An exact sensor (no noise, no
+dropouts, the default) draws nothing: its readings cannot depend on the draws.
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ class RangeSensor:
     """
 
     __slots__ = ("_plant", "_i", "_cfg", "_rng", "_period_us", "_next_us", "_reading",
-                 "_length_m")
+                 "_length_m", "_exact")
 
     def __init__(self, plant, vehicle: int, config, stream: np.random.Generator):
         self._plant = plant
@@ -121,11 +122,16 @@ class RangeSensor:
         self._next_us = 0
         self._reading: tuple[int, float, float] | None = None  # (t_us, gap_m, rate_mps)
         self._length_m = float(plant.params.length_m)
+        self._exact = (config.gap_noise_std_m == 0.0 and config.range_rate_noise_std_mps == 0.0
+                       and config.dropout_prob == 0.0)
 
     def _update(self, now_us: int) -> None:
         cfg, i = self._cfg, self._i
-        u_drop = float(self._rng.random())
-        n_gap, n_rate = self._rng.standard_normal(2).tolist()
+        if self._exact:
+            u_drop, n_gap, n_rate = 1.0, 0.0, 0.0
+        else:
+            u_drop = float(self._rng.random())
+            n_gap, n_rate = self._rng.standard_normal(2).tolist()
         st = self._plant.state
         gap = float(st[i - 1, 0] - st[i, 0] - self._length_m)
         if gap > cfg.max_range_m:

@@ -36,10 +36,24 @@ output of the same runs (``order_from``, e.g. that study's ``runs.csv``) where g
 by an estimate from the scenario (simulated time x vehicles, the SMPC weighted as five
 linear-baseline runs). Ties keep the sorted run-id order. The order changes only when parts
 are written, never what they contain.
+
+Replicas
+--------
+The seed and the trial enter a run only through its keyed random streams
+(:func:`cosim.rng.stream`, created by the engine alone). A run none of whose streams drew a
+number (ideal links, an exact sensor, fixed beacon phases: the PER 0 row of Fig. 7, say) is
+therefore the same for every seed and trial; its manifest says so (``seed_independent``).
+When such a run finishes, the runs of the study that differ from it only in the seed or the
+trial and have no part yet get its tables as their part (a *replica*: its own run id, trial,
+seed and configuration in ``run.json``, ``replica_of`` naming the run that was computed,
+``wall_time_s`` 0) instead of being run. So that replicas can be made, one run of each such
+group is submitted before the others. ``replicas = False`` (``cosim sweep --no-replicas``)
+runs everything; the merged tables are bit-identical either way (tested).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import multiprocessing
 import os
@@ -70,8 +84,10 @@ from .store import (
     check_out_dir,
     clean_stale_tmp,
     part_status,
+    read_part_info,
     write_index,
     write_part,
+    write_replica,
 )
 
 __all__ = ["LINE_EVERY_FRACTION", "LINE_EVERY_S", "SweepReport", "estimated_cost", "execute",
@@ -151,6 +167,23 @@ def longest_first(specs: Sequence[RunSpec],
     return [specs[i] for i in order]
 
 
+def replica_group(spec: RunSpec) -> str:
+    """The key shared by the runs that differ from ``spec`` only in the seed or the trial."""
+    return dataclasses.replace(spec.scenario, trial=0, seed=0).config_hash()
+
+
+def _one_per_group_first(specs: Sequence[RunSpec], group: dict[str, str]) -> list[RunSpec]:
+    """``specs`` (in order) with the first run of each replica group ahead of the others."""
+    seen: dict[str, int] = {}
+    rank = []
+    for s in specs:
+        g = group[s.run_id]
+        rank.append(seen.get(g, 0))
+        seen[g] = rank[-1] + 1
+    order = sorted(range(len(specs)), key=lambda i: rank[i])
+    return [specs[i] for i in order]
+
+
 # --------------------------------------------------------------------------------------------
 # One run (in a worker)
 # --------------------------------------------------------------------------------------------
@@ -216,7 +249,9 @@ class SweepReport:
     skipped : int
         Selected runs whose part was already present.
     ok, failed : int
-        Runs finished in this call, by status.
+        Runs finished in this call, by status (``ok`` includes the replicas).
+    replicated : int
+        Runs whose part is a replica of a seed-independent run (module docstring).
     lost : list of (run_id, str)
         Runs left unfinished by executor errors (rerun to resume).
     failures : list of (run_id, str)
@@ -241,6 +276,7 @@ class SweepReport:
     lost: list[tuple[str, str]] = field(default_factory=list)
     failures: list[tuple[str, str]] = field(default_factory=list)
     restarts: int = 0
+    replicated: int = 0
     gave_up: bool = False
     complete: bool = False
     wall_time_s: float = 0.0
@@ -251,8 +287,10 @@ class SweepReport:
         restarts = f"; {self.restarts} pool restart{'s' * (self.restarts != 1)}" \
             if self.restarts else ""
         lost = f"; {len(self.lost)} lost (rerun to resume)" if self.lost else ""
+        rep = (f" ({self.replicated} of them replicas of seed-independent runs)"
+               if self.replicated else "")
         return (f"cosim sweep {self.name}: {self.total} runs{shard}; {self.skipped} already "
-                f"done; ran {self.ok + self.failed}: {self.ok} ok, {self.failed} failed"
+                f"done; ran {self.ok + self.failed}: {self.ok} ok{rep}, {self.failed} failed"
                 f"{restarts}{lost}; {self.wall_time_s:.1f} s; parts in "
                 f"{self.out_dir / PARTS}")
 
@@ -455,7 +493,8 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
               progress: Progress = None, *, retry_failed: bool = False,
               max_restarts: int = 3, max_pending: int | None = None,
               runs: Sequence[RunSpec] | None = None,
-              run_times: dict[str, float] | None = None) -> SweepReport:
+              run_times: dict[str, float] | None = None,
+              replicas: bool = True) -> SweepReport:
     """Run a study's missing runs and write one part per run into ``out_dir/parts``.
 
     Every expanded scenario is validated before anything runs. Runs whose part is present are
@@ -490,6 +529,8 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
         The study's expanded runs, when already at hand (default: ``study.runs()``).
     run_times : dict, optional
         Recorded wall times by run id, for the submission order (:func:`longest_first`).
+    replicas : bool
+        Replicate seed-independent runs instead of running their siblings (module docstring).
 
     Returns
     -------
@@ -516,13 +557,31 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
     report = SweepReport(name=study.name, out_dir=out, total=len(specs),
                          selected=len(selected))
     missing: list[RunSpec] = []
+    done_ok: list[RunSpec] = []
     for spec in selected:
         status = part_status(parts, spec.run_id)
         if status == "ok" or (status == "failed" and not retry_failed):
             report.skipped += 1
+            if status == "ok":
+                done_ok.append(spec)
         else:
             missing.append(spec)
-    todo: deque[RunSpec] = deque(longest_first(missing, run_times))
+    ordered = longest_first(missing, run_times)
+    siblings: dict[str, list[RunSpec]] | None = None
+    group: dict[str, str] = {}
+    if replicas and missing:
+        group = {s.run_id: replica_group(s) for s in [*missing, *done_ok]}
+        siblings = {}
+        for s in missing:
+            siblings.setdefault(group[s.run_id], []).append(s)
+        ordered = _one_per_group_first(ordered, group)
+    todo: deque[RunSpec] = deque(ordered)
+    settled: set[str] = set()  # replica groups known not to be seed-independent
+    if siblings:  # a finished seed-independent run of an earlier call: replicate it now
+        for spec in done_ok:
+            g = siblings.get(group[spec.run_id])
+            if g and len(g) and _seed_independent_part(parts, spec):
+                _replicate(spec, g, parts, report, todo)
 
     owned = executor is None
     if owned:
@@ -541,7 +600,10 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
         while todo or pending:
             broken = False
             while todo and len(pending) < window:
-                spec = todo.popleft()
+                spec = (_next_eligible(todo, pending, group, settled) if siblings
+                        else todo.popleft())
+                if spec is None:  # every run waits for its group's first run
+                    break
                 try:
                     fut = ex.submit(execute, spec, outputs)
                 except BrokenExecutor:
@@ -553,11 +615,12 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
                 done, _ = wait(list(pending), timeout=1.0, return_when=FIRST_COMPLETED)
                 for fut in done:
                     spec = pending.pop(fut)
-                    broken |= _collect(fut, spec, parts, report, todo)
+                    broken |= _collect(fut, spec, parts, report, todo, siblings, group,
+                                       settled)
             if broken:
                 for fut, spec in list(pending.items()):
                     if fut.done():
-                        _collect(fut, spec, parts, report, todo)
+                        _collect(fut, spec, parts, report, todo, siblings, group, settled)
                     else:
                         fut.cancel()
                         todo.appendleft(spec)
@@ -588,8 +651,43 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
     return report
 
 
+def _next_eligible(todo: deque[RunSpec], pending: dict[Future, RunSpec],
+                   group: dict[str, str], settled: set[str]) -> RunSpec | None:
+    """Take the first run of ``todo`` whose replica group has no run in flight (a run in
+    flight may turn out seed-independent and make the others replicas) unless the group is
+    ``settled`` (one of its runs drew: the others run too), or None."""
+    busy = {group[s.run_id] for s in pending.values()} - settled
+    for i, spec in enumerate(todo):
+        if group[spec.run_id] not in busy:
+            del todo[i]
+            return spec
+    return None
+
+
+def _seed_independent_part(parts: Path, spec: RunSpec) -> bool:
+    info = read_part_info(parts, spec.run_id)
+    return bool(info and info.get("manifest", {}).get("seed_independent")
+                and not info.get("manifest", {}).get("replica_of"))
+
+
+def _replicate(source: RunSpec, group: list[RunSpec], parts: Path, report: SweepReport,
+               todo: deque[RunSpec]) -> None:
+    """Replicate ``source``'s part for every run of its group still to be submitted."""
+    waiting = {s.run_id for s in todo}
+    for sib in list(group):
+        if sib.run_id == source.run_id:
+            group.remove(sib)
+        elif sib.run_id in waiting:
+            write_replica(parts, source, sib)
+            todo.remove(sib)
+            group.remove(sib)
+            report.ok += 1
+            report.replicated += 1
+
+
 def _collect(fut: Future, spec: RunSpec, parts: Path, report: SweepReport,
-             todo: deque[RunSpec]) -> bool:
+             todo: deque[RunSpec], siblings: dict[str, list[RunSpec]] | None = None,
+             group: dict[str, str] | None = None, settled: set[str] | None = None) -> bool:
     """Handle one finished future; return True when the executor is broken."""
     if fut.cancelled():
         todo.appendleft(spec)
@@ -605,6 +703,13 @@ def _collect(fut: Future, spec: RunSpec, parts: Path, report: SweepReport,
         return False
     outcome = fut.result()
     write_part(parts, spec, outcome)
+    if siblings and group:
+        if outcome["status"] == "ok" and outcome.get("manifest", {}).get("seed_independent"):
+            g = siblings.get(group[spec.run_id])
+            if g:
+                _replicate(spec, g, parts, report, todo)
+        elif settled is not None:
+            settled.add(group[spec.run_id])
     if outcome["status"] == "ok":
         report.ok += 1
     else:

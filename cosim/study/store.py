@@ -33,7 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .spec import RunSpec, Study
 
 __all__ = ["FAILED", "INDEX", "PARTS", "check_out_dir", "clean_stale_tmp", "part_status",
-           "read_index", "write_index", "write_part"]
+           "read_index", "read_part_info", "write_index", "write_part", "write_replica"]
 
 PARTS = "parts"
 """Sub-folder of the output folder holding the parts."""
@@ -92,6 +92,54 @@ def part_status(parts: Path, run_id: str) -> str | None:
     if (parts / f"{run_id}{FAILED}").is_file():
         return "failed"
     return None
+
+
+def read_part_info(parts: Path, run_id: str) -> dict[str, Any] | None:
+    """The ``run.json`` of one run's ok part, or None (no ok part, or unreadable)."""
+    try:
+        return json.loads((parts / run_id / "run.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_replica(parts: Path, source: RunSpec, spec: RunSpec) -> None:
+    """Write ``spec``'s part as a replica of ``source``'s ok part (atomically, like a part).
+
+    The table files are copied byte for byte; ``run.json`` is ``source``'s with ``spec``'s
+    identity (run id, trial, overrides; in the manifest its configuration, hash, seed and
+    trial), ``replica_of`` naming ``source`` and a wall time of 0. Only for a run that differs
+    from ``source`` in nothing but the seed or the trial, ``source`` being seed-independent
+    (see :mod:`cosim.study.runner`).
+    """
+    src = parts / source.run_id
+    info = json.loads((src / "run.json").read_text())
+    sc = spec.scenario
+    manifest = dict(info.get("manifest", {}))
+    manifest.update(config=sc.to_dict(), config_hash=sc.config_hash(), seed=sc.seed,
+                    trial=sc.trial, replica_of=source.run_id,
+                    timing={"wall_time_s": 0.0, "replica_of": source.run_id})
+    info.update(run_id=spec.run_id, trial=spec.trial, overrides=dict(spec.overrides),
+                wall_time_s=0.0, manifest=manifest)
+    body = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
+    tmp = parts / _tmp_name(spec.run_id)
+    tmp.mkdir()
+    try:
+        for f in sorted(src.iterdir()):
+            if f.name != "run.json":
+                shutil.copyfile(f, tmp / f.name)
+        write_bytes(tmp / "run.json", body)
+        _fsync_dir(tmp)
+        try:
+            os.replace(tmp, parts / spec.run_id)
+        except OSError:
+            if not (parts / spec.run_id).is_dir():
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
+        _fsync_dir(parts)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    (parts / f"{spec.run_id}{FAILED}").unlink(missing_ok=True)
 
 
 def write_part(parts: Path, spec: RunSpec, outcome: Mapping[str, Any]) -> None:
