@@ -622,6 +622,10 @@ def test_order_from_a_runs_table_same_results_and_bad_tables_exit_2(tmp_path, ca
                   "--order-from", str(tmp_path / "none.csv")])
     _, err = capsys.readouterr()
     assert code == 2 and "none.csv" in err
+    bad.write_text("run_id,wall_time_s\nabc,slow\n")
+    code = _main(["sweep", str(path), "--out", str(tmp_path / "o4"), "--order-from", str(bad)])
+    _, err = capsys.readouterr()
+    assert code == 2 and "holds no number" in err and err.count("\n") == 1
 
 
 def test_the_study_benchmark_schedules_recorded_runs_and_names_bad_parts(tmp_path):
@@ -649,6 +653,7 @@ DETERMINISTIC = """\
 [study]
 name = "det"
 trials = 3
+outputs = ["metrics", "timeseries", "packets"]
 """ + FAST_BASE.format(duration=2.0) + """\
 [axes]
 "channel.per" = [0.0, 0.2]
@@ -667,9 +672,11 @@ def test_seed_independent_runs_are_replicated_bit_identically(tmp_path, capsys):
     rep = run_study(study, tmp_path / "rep", jobs=2, progress=False)
     # PER 0: 2 cells x (3 trials - 1) replicas; PER 0.2 draws its losses: no replica
     assert (rep.ok, rep.replicated, rep.complete) == (12, 4, True)
-    merge(tmp_path / "full")
-    merge(tmp_path / "rep")
+    for out in ("full", "rep"):
+        merge(tmp_path / out, timeseries=True, tables=["packets"])
     assert _deterministic(tmp_path / "rep") == _deterministic(tmp_path / "full")
+    for table in ("timeseries.csv", "packets.csv"):
+        assert (tmp_path / "rep" / table).read_bytes() == (tmp_path / "full" / table).read_bytes()
     runs = pd.read_csv(tmp_path / "rep" / "runs.csv")
     assert (runs.wall_time_s == 0).sum() == 4
     assert set(runs[runs.wall_time_s == 0]["channel.per"]) == {0.0}
@@ -688,8 +695,13 @@ def test_seed_independent_runs_are_replicated_bit_identically(tmp_path, capsys):
     import shutil
     for d in replicas[:2]:
         shutil.rmtree(d)
-    again = run_study(study, tmp_path / "rep", jobs=1, progress=False)
+    capsys.readouterr()
+    again = run_study(study, tmp_path / "rep", jobs=1, progress="lines")
     assert (again.skipped, again.ok, again.replicated) == (10, 2, 2)
+    import re
+    counts = [(int(a), int(b)) for a, b in re.findall(r"(\d+)/(\d+) done",
+                                                      capsys.readouterr().err)]
+    assert counts and all(a <= b for a, b in counts) and counts[-1][0] == counts[-1][1]
     merge(tmp_path / "rep")
     assert _deterministic(tmp_path / "rep") == _deterministic(tmp_path / "full")
     # the command line: --no-replicas runs everything
@@ -713,9 +725,16 @@ def test_seed_independence_is_what_the_streams_say():
              ({"sensor.gap_noise_std_m": 0.05}, False), ({"sensor.dropout_prob": 0.1}, False),
              ({"timing.beacon_phase": "random"}, False),
              ({"channel.latency_model": "exponential"}, False)]
+    from cosim.study.runner import certainly_draws
+    from cosim.study.spec import RunSpec
+
     for extra, expected in cases:
-        r = run(Scenario().with_overrides({**base, **extra}))
+        sc = Scenario().with_overrides({**base, **extra})
+        r = run(sc)
         assert r.manifest()["seed_independent"] is expected, extra
+        # the runner's static test never calls a seed-independent run certain to draw
+        spec = RunSpec(run_id="x", overrides={}, trial=0, scenario=sc)
+        assert certainly_draws(spec) is not expected, extra
     # and a seed-independent run is the same for another seed and trial
     a = run(Scenario().with_overrides(base))
     b = run(Scenario().with_overrides({**base, "seed": 99, "trial": 7}))
@@ -725,16 +744,23 @@ def test_seed_independence_is_what_the_streams_say():
 
 def test_only_the_engine_creates_keyed_streams():
     """The proof behind replicas: the seed and trial reach a run only through the engine's
-    keyed streams (no other module calls ``rng.stream`` or makes its own generator)."""
+    keyed streams (no other module of the simulation makes a generator, uses the stdlib's
+    random, or reads a scenario's seed or trial)."""
     import re
 
     root = Path(__file__).resolve().parents[1] / "cosim"
-    callers = set()
+    makers, readers = set(), set()
     for f in root.rglob("*.py"):
-        text = f.read_text()
-        if f.parts[-2] == "bench" or f.name == "rng.py":
+        rel = f.relative_to(root).as_posix()
+        if rel.startswith("bench/") or rel == "rng.py":
             continue
-        if re.search(r"rng\.stream\(|default_rng\(|np\.random\.(seed|rand|normal|random)\(",
-                     text):
-            callers.add(f.relative_to(root).as_posix())
-    assert callers == {"engine.py"}
+        text = f.read_text()
+        if re.search(r"rng\.stream\(|default_rng\(|np\.random\.\w+\(|PCG64|SeedSequence|"
+                     r"^\s*(import random|from random import)", text, re.M):
+            makers.add(rel)
+        if re.search(r"\b(sc|scenario|self\.sc|spec\.scenario|run_sc)\.(seed|trial)\b", text):
+            readers.add(rel)
+    assert makers == {"engine.py"}
+    # besides the engine's streams: the manifest, the command line's printout, run ids
+    assert readers <= {"engine.py", "results.py", "cli.py", "study/spec.py", "study/store.py"}
+    assert "engine.py" in readers

@@ -6,7 +6,8 @@ Rows (each measured in this benchmark's processes; timings never go in tests):
 * **Fig. 7 sample**: one trial (trial 0) of every (PER, r) cell of ``paper_fig7_eb`` (63 runs),
   run on ``jobs`` worker processes, submitted longest first
   (:func:`cosim.study.runner.longest_first`, by the estimate); the study's wall time is
-  estimated as the sample's makespan x 20 (trials).
+  estimated as the sample's makespan x 20 (trials), and with the runner's replicas as the
+  run time (a seed-independent cell once, the others x 20) over the workers.
   Every run's per-follower tick times (``update`` + branch-and-bound) are pooled for the
   study-wide median and p95.
 * **Three runs**: PER 0.6, r = 9; PER 0, r = 1; the linear baseline (PER 0, r = 1), 60 s each,
@@ -92,6 +93,7 @@ def _one_run(overrides: dict[str, Any]) -> dict[str, Any]:
     m = r.tables()["metrics"]
     tot = m[m.vehicle.astype(str) == "all"].set_index("metric").value
     return {"wall_s": wall, "ticks_s": ticks[ticks > 0].astype(np.float32),
+            "seed_independent": bool(r.trace.seed_independent),
             "eb_s": float(tot.get("eb_duration_s", np.nan)),
             "collisions": float(tot.get("collisions", np.nan))}
 
@@ -121,11 +123,16 @@ def _sample(jobs: int, extra: dict[str, Any]) -> dict[str, Any]:
         outs = list(ex.map(_one_run, [s.overrides for s in order]))
     wall = time.perf_counter() - t0
     walls = [o["wall_s"] for o in outs]
+    # with replicas (the runner's default) a seed-independent cell is computed once, not 20x
+    cpu = sum(w * (1 if o.get("seed_independent") else FIG7_TRIALS)
+              for w, o in zip(walls, outs, strict=True))
     outcome = {tuple(s.overrides[k] for k in ("channel.per", "topology.r")):
                (o["eb_s"], o["collisions"]) for s, o in zip(order, outs, strict=True)}
     ticks = np.concatenate([o["ticks_s"] for o in outs]).astype(float)
     return {"runs": len(cells), "jobs": jobs, "makespan_s": wall,
             "study_estimate_min": wall * FIG7_TRIALS / 60.0,
+            "study_estimate_replicas_min": cpu / jobs / 60.0,
+            "seed_independent_cells": int(sum(bool(o.get("seed_independent")) for o in outs)),
             "run_median_s": statistics.median(walls), "run_mean_s": statistics.fmean(walls),
             "run_p95_s": float(np.percentile(walls, 95)), "run_max_s": max(walls),
             "ticks": int(ticks.size), "tick_median_ms": float(np.median(ticks) * 1e3),
@@ -205,8 +212,11 @@ def report_markdown(result: dict) -> str:
         lines += ["| Fig. 7 stratified sample (trial 0 of each of the 63 cells) | value |",
                   "|---|---:|",
                   f"| sample makespan ({s['jobs']} workers) [s] | {s['makespan_s']:.1f} |",
-                  f"| estimated study wall time (x {FIG7_TRIALS}) [min] | "
+                  f"| estimated study wall time (x {FIG7_TRIALS}, every run computed) [min] | "
                   f"{s['study_estimate_min']:.1f} |",
+                  f"| estimated with replicas ({s['seed_independent_cells']} seed-independent "
+                  f"cells computed once; run time / workers) [min] | "
+                  f"{s['study_estimate_replicas_min']:.1f} |",
                   f"| run wall median / mean / p95 / max [s] | {s['run_median_s']:.2f} / "
                   f"{s['run_mean_s']:.2f} / {s['run_p95_s']:.2f} / {s['run_max_s']:.2f} |",
                   f"| follower ticks (update + B&B), pooled | {s['ticks']} |",
@@ -242,7 +252,8 @@ def report_markdown(result: dict) -> str:
         lb = sc["lower_bound_s"]
         for label, key in (("run-id order (before)", "run_id_order_s"),
                            ("longest first", "longest_first_s")):
-            lines.append(f"| {label} | {sc[key] / 60:.2f} | {sc[key] / lb - 1:+.1%} |")
+            over = f"{sc[key] / lb - 1:+.1%}" if lb > 0 else "-"
+            lines.append(f"| {label} | {sc[key] / 60:.2f} | {over} |")
         lines.append(f"| lower bound max(CPU / workers, longest run) | {lb / 60:.2f} | |")
         lines.append("")
     return "\n".join(lines)

@@ -133,7 +133,8 @@ class LossProcess(Protocol):
     """
 
     draws_per_packet: int
-    """Uniforms consumed per packet, whatever the state; column 0 decides the loss."""
+    """Uniforms consumed per packet, whatever the state; column 0 decides the loss (0 only
+    for a model that never loses a packet)."""
 
     def lost_block(self, u: np.ndarray) -> np.ndarray:
         """Loss of the next ``len(u)`` packets.

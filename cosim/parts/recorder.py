@@ -83,7 +83,7 @@ class RunTrace:
     sensed_gap_m: np.ndarray | None = None           # (K, n) range-sensor gap, NaN = none
     sensed_range_rate_mps: np.ndarray | None = None  # (K, n)
     eb_safe_stop: np.ndarray | None = None  # (K, n) bool: EB entered by the safe-stop check
-    seed_independent: bool = False  # no keyed stream drew a number (see Engine.seed_independent)
+    seed_independent: bool = False  # no keyed stream drew (see Simulation.seed_independent)
 
 
 def packet_array(rows: list[tuple[int, int, int, int, int]]) -> np.ndarray:

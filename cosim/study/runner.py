@@ -32,7 +32,8 @@ Order
 -----
 The runs to do are submitted longest first (:func:`longest_first`), so no worker is left
 with a long run at the end while the others idle: by the wall times recorded in an earlier
-output of the same runs (``order_from``, e.g. that study's ``runs.csv``) where given, else
+output of the same runs (``run_times``, read by :func:`read_run_times` from e.g. that study's
+``runs.csv``; ``cosim sweep --order-from``) where given, else
 by an estimate from the scenario (simulated time x vehicles, the SMPC weighted as five
 linear-baseline runs). Ties keep the sorted run-id order. The order changes only when parts
 are written, never what they contain.
@@ -47,7 +48,10 @@ When such a run finishes, the runs of the study that differ from it only in the 
 trial and have no part yet get its tables as their part (a *replica*: its own run id, trial,
 seed and configuration in ``run.json``, ``replica_of`` naming the run that was computed,
 ``wall_time_s`` 0) instead of being run. So that replicas can be made, one run of each such
-group is submitted before the others. ``replicas = False`` (``cosim sweep --no-replicas``)
+group is submitted before the others, and the others of a group wait while one of its runs is
+in flight, unless the group is *settled*: one of its runs drew (or failed), or its scenario
+certainly draws (:func:`certainly_draws`: lossy i.i.d. links, a noisy sensor, random beacon
+phases or jitter, a random latency model). ``replicas = False`` (``cosim sweep --no-replicas``)
 runs everything; the merged tables are bit-identical either way (tested).
 """
 
@@ -129,15 +133,19 @@ def read_run_times(path: str | Path) -> dict[str, float]:
     p = Path(path)
     try:
         df = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, ImportError) as exc:
         raise ConfigError(f"--order-from {path}: cannot read it ({exc})", "--order-from") \
             from None
     for col in ("run_id", "wall_time_s"):
         if col not in df.columns:
             raise ConfigError(f"--order-from {path}: no column {col!r} (expected a study's "
                               "runs table)", "--order-from")
-    df = df[["run_id", "wall_time_s"]].dropna()
-    return {str(r): float(w) for r, w in zip(df["run_id"], df["wall_time_s"], strict=True) if w > 0}
+    wall = pd.to_numeric(df["wall_time_s"], errors="coerce")
+    if wall.isna().all() and len(df):
+        raise ConfigError(f"--order-from {path}: column 'wall_time_s' holds no number",
+                          "--order-from")
+    return {str(r): float(w) for r, w in zip(df["run_id"], wall, strict=True)
+            if w == w and w > 0}
 
 
 def longest_first(specs: Sequence[RunSpec],
@@ -165,6 +173,17 @@ def longest_first(specs: Sequence[RunSpec],
         est = [times.get(s.run_id, e * scale) for s, e in zip(specs, est, strict=True)]
     order = sorted(range(len(specs)), key=lambda i: -est[i])
     return [specs[i] for i in order]
+
+
+def certainly_draws(spec: RunSpec) -> bool:
+    """True when the run's scenario is sure to draw random numbers (so it is not
+    seed-independent); False means only "maybe not" (the run itself tells)."""
+    sc = spec.scenario
+    ch, se, tm = sc.channel, sc.sensor, sc.timing
+    return ((ch.model == "bernoulli" and ch.per > 0.0) or ch.latency_model != "constant"
+            or tm.beacon_phase == "random" or tm.beacon_jitter_s > 0.0
+            or (se.enabled and (se.gap_noise_std_m > 0.0 or se.range_rate_noise_std_mps > 0.0
+                                or se.dropout_prob > 0.0)))
 
 
 def replica_group(spec: RunSpec) -> str:
@@ -576,12 +595,20 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
             siblings.setdefault(group[s.run_id], []).append(s)
         ordered = _one_per_group_first(ordered, group)
     todo: deque[RunSpec] = deque(ordered)
-    settled: set[str] = set()  # replica groups known not to be seed-independent
-    if siblings:  # a finished seed-independent run of an earlier call: replicate it now
+    # replica groups whose runs need not wait for one another: one of their runs drew (or
+    # failed), or their scenario certainly draws
+    settled: set[str] = {group[s.run_id] for s in missing if certainly_draws(s)} \
+        if siblings else set()
+    if siblings:  # a finished run of an earlier call: replicate it now, or settle its group
         for spec in done_ok:
             g = siblings.get(group[spec.run_id])
-            if g and len(g) and _seed_independent_part(parts, spec):
+            if not g:
+                continue
+            if _seed_independent_part(parts, spec):
                 _replicate(spec, g, parts, report, todo)
+            else:
+                settled.add(group[spec.run_id])
+    replicated_at_start = report.replicated
 
     owned = executor is None
     if owned:
@@ -590,7 +617,7 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
         window = max_pending or (1 if workers == 1 else 2 * workers)
     else:
         window = max_pending or max(len(todo), 1)
-    bar = _progress(progress, study.name, len(todo), report.skipped)
+    bar = _progress(progress, study.name, len(todo) + replicated_at_start, report.skipped)
     ex: Executor | None = None
     pending: dict[Future, RunSpec] = {}
     outputs = study.outputs
@@ -654,8 +681,8 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
 def _next_eligible(todo: deque[RunSpec], pending: dict[Future, RunSpec],
                    group: dict[str, str], settled: set[str]) -> RunSpec | None:
     """Take the first run of ``todo`` whose replica group has no run in flight (a run in
-    flight may turn out seed-independent and make the others replicas) unless the group is
-    ``settled`` (one of its runs drew: the others run too), or None."""
+    flight may turn out seed-independent and make the others replicas) or is ``settled``
+    (see :func:`run_study`), or None."""
     busy = {group[s.run_id] for s in pending.values()} - settled
     for i, spec in enumerate(todo):
         if group[spec.run_id] not in busy:
@@ -665,9 +692,9 @@ def _next_eligible(todo: deque[RunSpec], pending: dict[Future, RunSpec],
 
 
 def _seed_independent_part(parts: Path, spec: RunSpec) -> bool:
+    """Whether ``spec``'s stored ok part is seed-independent (a replica's source or a replica)."""
     info = read_part_info(parts, spec.run_id)
-    return bool(info and info.get("manifest", {}).get("seed_independent")
-                and not info.get("manifest", {}).get("replica_of"))
+    return bool(info and info.get("manifest", {}).get("seed_independent"))
 
 
 def _replicate(source: RunSpec, group: list[RunSpec], parts: Path, report: SweepReport,
