@@ -249,8 +249,9 @@ class GPConfig(_Section):
 
     enabled: bool = param(True, "fit and broadcast a GP at every beacon")
     samples: int = param(5, "speed samples in the GP window (100 ms apart)", ge=2, le=50)
-    mean: str = param("linear", "GP mean: zero on centred data (decision), literal zero, or "
-                      "a linear trend", choices=("centred", "zero", "linear"))
+    mean: str = param("centred", "GP mean: zero on centred data (decision, FORMULATION 9's "
+                      "rule), literal zero, or a linear trend", choices=("centred", "zero",
+                                                                           "linear"))
     learn_signal: bool = param(False, "also learn the signal std s (paper: s = 1)")
     signal_mps: float = param(1.0, "signal std s of the RBF kernel", unit="m/s", gt=0.0,
                               le=100.0)

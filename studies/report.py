@@ -170,8 +170,8 @@ def ablation_section(m: pd.DataFrame, numbers: dict) -> list[str]:
 
 
 CANDIDATES = (
-    ("linear (default)", "paper_fig7_eb", "driving_cycles"),
-    ("centred", "paper_fig7_eb_centred", "driving_cycles_centred"),
+    ("centred (default)", "paper_fig7_eb", "driving_cycles"),
+    ("linear", "paper_fig7_eb_linear", "driving_cycles_linear"),
 )
 """FORMULATION 9's candidates: label, Fig. 7 grid study, driving-cycles study (folders)."""
 
@@ -241,9 +241,10 @@ def candidates_section(root: Path, numbers: dict) -> list[str]:
     if not found:
         return []
     out = ["## FORMULATION 9's rule for defaults: the two candidates", "",
-           "Linear = the defaults (GP mean linear, chance-tightened gap rows); centred = "
-           "`gp.mean = \"centred\"`, `controller.smpc.gap_constraint = \"nominal\"` (everything "
-           "else as by default). Same seeds and trials, so the loss draws are shared.", "",
+           "Centred = the defaults (GP mean zero on centred data, nominal gap rows); linear = "
+           "the linear reading (`gp.mean = \"linear\"`, `controller.smpc.gap_constraint = "
+           "\"chance\"`, everything else as by default: `studies/*/linear.toml`). Same seeds "
+           "and trials, so the loss draws are shared.", "",
            "Criterion (1), no collision on the whole grid and the driving cycles:", ""]
     out += _table(pd.DataFrame(rows))
     out += ["Criterion (2), the paper's claims (paired 9- minus 1-look-ahead, 95 % CI, "
@@ -457,8 +458,8 @@ def main(argv=None) -> int:
                      "topology.r"], None, None),
         "gp_mean": (["gp.mean", "channel.per", "topology.r"], "channel.per", "gp.mean"),
         "driving_cycles": (["leader.trace_csv", "topology.r"], None, None),
-        "driving_cycles_centred": (["leader.trace_csv", "topology.r"], None, None),
-        "paper_fig7_eb_centred": (["channel.per", "topology.r"], None, None),
+        "driving_cycles_linear": (["leader.trace_csv", "topology.r"], None, None),
+        "paper_fig5_per05_linear": (["topology.r"], None, None),
         "latency_per0": (["gp.enabled", "topology.r", "channel.latency_s"], None, None),
         "safety_screen_centred": (["channel.per", "topology.r"], None, None),
         "safe_stop_check": (["controller.smpc.safe_stop", "channel.per", "topology.r"], None,

@@ -8,6 +8,9 @@ for s in paper_fig4_ideal paper_fig3_prediction paper_fig5_per05 paper_fig7_eb g
          safety_screen_cycles safe_stop_check eb_margin_screen safety_screen_centred; do
   cosim sweep "studies/$s/study.toml" --out "out/$s" --jobs "$JOBS"
 done
+for s in paper_fig4_ideal paper_fig3_prediction paper_fig5_per05 paper_fig7_eb driving_cycles; do
+  cosim sweep "studies/$s/linear.toml" --out "out/${s}_linear" --jobs "$JOBS"   # the linear reading
+done
 cosim sweep studies/latency/per0.toml --out out/latency_per0 --jobs "$JOBS"
 cosim sweep studies/eb_margin_screen/per0.toml --out out/eb_margin_screen_per0 --jobs "$JOBS"
 cosim merge out/paper_fig4_ideal --timeseries

@@ -174,15 +174,17 @@ def test_cap_holds_back_a_follower_pulled_by_a_far_neighbour() -> None:
 
 @pytest.mark.slow
 def test_the_fig5_collision_is_gone(tmp_path) -> None:
-    """The Fig. 5 run that collided with the safety defaults before the check and the
-    predicted-EB margin (PER 0.5, r = 9, trial 3: vehicle 9 hits vehicle 8 at 44.0 s) runs to
-    45 s without a collision with the defaults, and still collides with both off."""
+    """The Fig. 5 run that collided with the linear-mean safety defaults before the check and
+    the predicted-EB margin (PER 0.5, r = 9, trial 3: vehicle 9 hits vehicle 8 at 44.0 s) runs
+    to 45 s without a collision with them, and still collides with both off (the linear
+    reading: studies/presets/linear_reading.toml)."""
     import subprocess
 
     import pandas as pd
 
     base = [sys.executable, "-m", "cosim", "run", "--set", "channel.per=0.5",
-            "--set", "topology.r=9", "--set", "trial=3", "--set", "duration_s=45"]
+            "--set", "topology.r=9", "--set", "trial=3", "--set", "duration_s=45",
+            "--set", "gp.mean=linear", "--set", "controller.smpc.gap_constraint=chance"]
     legacy = ["--set", "controller.smpc.safe_stop=false",
               "--set", "controller.smpc.eb_predict_margin_m=0"]
     out = {}

@@ -227,7 +227,7 @@ def test_make_smpc_maps_the_safety_keys() -> None:
     base = make_smpc(Scenario(), 1, (0,)).params
     assert (base.gap_constraint, base.terminal_safety, base.hop_decay,
             base.eb_hold_below_guard, base.slack_linear_weight,
-            base.leader_input_min_mps2) == ("chance", True, 0.5, True, -1.0, -3.8)
+            base.leader_input_min_mps2) == ("nominal", True, 0.5, True, -1.0, -3.8)
     legacy = make_smpc(Scenario().with_overrides({
         "controller.smpc.terminal_safety": False, "controller.smpc.hop_decay": 1.0,
         "controller.smpc.eb_hold_below_guard": False,

@@ -63,7 +63,7 @@ class SMPCConfig(Section):
                                    ge=5, le=41)
     event_grid_span_sigma: float = param(3.0, "grid spans +-this many standard deviations",
                                          gt=0.0, le=10.0)
-    gap_constraint: str = param("chance", "gap rows d(k) >= 0: nominal (the optimiser's "
+    gap_constraint: str = param("nominal", "gap rows d(k) >= 0: nominal (the optimiser's "
                                 "events) or chance (for the worst event sequence of the chance "
                                 "set: a deterministic tightening)",
                                 choices=("nominal", "chance"))
