@@ -109,7 +109,7 @@ def _overrides(text: str) -> dict[str, Any]:
 
 def _sample(jobs: int, extra: dict[str, Any]) -> dict[str, Any]:
     from ..config import Scenario
-    from ..study.runner import estimated_cost, longest_first
+    from ..study.runner import longest_first
     from ..study.spec import RunSpec
 
     cells = [{"controller.name": "smpc", "channel.per": p, "topology.r": r, "trial": 0, **extra}
@@ -117,7 +117,6 @@ def _sample(jobs: int, extra: dict[str, Any]) -> dict[str, Any]:
     specs = [RunSpec(run_id=f"{i:04d}", overrides=c, trial=0,
                      scenario=Scenario().with_overrides(c)) for i, c in enumerate(cells)]
     order = longest_first(specs)
-    assert {estimated_cost(s) for s in order}  # every cell has an estimate
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=jobs) as ex:
         outs = list(ex.map(_one_run, [s.overrides for s in order]))

@@ -586,28 +586,12 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
         else:
             missing.append(spec)
     ordered = longest_first(missing, run_times)
-    siblings: dict[str, list[RunSpec]] | None = None
-    group: dict[str, str] = {}
-    if replicas and missing:
-        group = {s.run_id: replica_group(s) for s in [*missing, *done_ok]}
-        siblings = {}
-        for s in missing:
-            siblings.setdefault(group[s.run_id], []).append(s)
-        ordered = _one_per_group_first(ordered, group)
+    reps = _Replicas(missing, done_ok, parts, report) if replicas and missing else None
+    if reps is not None:
+        ordered = _one_per_group_first(ordered, reps.group)
     todo: deque[RunSpec] = deque(ordered)
-    # replica groups whose runs need not wait for one another: one of their runs drew (or
-    # failed), or their scenario certainly draws
-    settled: set[str] = {group[s.run_id] for s in missing if certainly_draws(s)} \
-        if siblings else set()
-    if siblings:  # a finished run of an earlier call: replicate it now, or settle its group
-        for spec in done_ok:
-            g = siblings.get(group[spec.run_id])
-            if not g:
-                continue
-            if _seed_independent_part(parts, spec):
-                _replicate(spec, g, parts, report, todo)
-            else:
-                settled.add(group[spec.run_id])
+    if reps is not None:  # a finished run of an earlier call: replicate it now, or settle it
+        reps.from_earlier_parts(done_ok, todo)
     replicated_at_start = report.replicated
 
     owned = executor is None
@@ -627,8 +611,7 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
         while todo or pending:
             broken = False
             while todo and len(pending) < window:
-                spec = (_next_eligible(todo, pending, group, settled) if siblings
-                        else todo.popleft())
+                spec = reps.next_eligible(todo, pending) if reps else todo.popleft()
                 if spec is None:  # every run waits for its group's first run
                     break
                 try:
@@ -642,12 +625,11 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
                 done, _ = wait(list(pending), timeout=1.0, return_when=FIRST_COMPLETED)
                 for fut in done:
                     spec = pending.pop(fut)
-                    broken |= _collect(fut, spec, parts, report, todo, siblings, group,
-                                       settled)
+                    broken |= _collect(fut, spec, parts, report, todo, reps)
             if broken:
                 for fut, spec in list(pending.items()):
                     if fut.done():
-                        _collect(fut, spec, parts, report, todo, siblings, group, settled)
+                        _collect(fut, spec, parts, report, todo, reps)
                     else:
                         fut.cancel()
                         todo.appendleft(spec)
@@ -678,43 +660,71 @@ def run_study(study: Study, out_dir: str | Path, executor: Executor | None = Non
     return report
 
 
-def _next_eligible(todo: deque[RunSpec], pending: dict[Future, RunSpec],
-                   group: dict[str, str], settled: set[str]) -> RunSpec | None:
-    """Take the first run of ``todo`` whose replica group has no run in flight (a run in
-    flight may turn out seed-independent and make the others replicas) or is ``settled``
-    (see :func:`run_study`), or None."""
-    busy = {group[s.run_id] for s in pending.values()} - settled
-    for i, spec in enumerate(todo):
-        if group[spec.run_id] not in busy:
-            del todo[i]
-            return spec
-    return None
+class _Replicas:
+    """The replica bookkeeping of one :func:`run_study` call (see the module docstring).
 
+    ``group`` maps every run id (to do or done) to its replica group; ``siblings`` holds the
+    runs still without a part per group; ``settled`` the groups whose runs need not wait for
+    one another (one of their runs drew or failed, or their scenario certainly draws).
+    """
 
-def _seed_independent_part(parts: Path, spec: RunSpec) -> bool:
-    """Whether ``spec``'s stored ok part is seed-independent (a replica's source or a replica)."""
-    info = read_part_info(parts, spec.run_id)
-    return bool(info and info.get("manifest", {}).get("seed_independent"))
+    def __init__(self, missing: Sequence[RunSpec], done_ok: Sequence[RunSpec], parts: Path,
+                 report: SweepReport):
+        self.parts, self.report = parts, report
+        self.group = {s.run_id: replica_group(s) for s in [*missing, *done_ok]}
+        self.siblings: dict[str, list[RunSpec]] = {}
+        for s in missing:
+            self.siblings.setdefault(self.group[s.run_id], []).append(s)
+        self.settled = {self.group[s.run_id] for s in missing if certainly_draws(s)}
 
+    def from_earlier_parts(self, done_ok: Sequence[RunSpec], todo: deque[RunSpec]) -> None:
+        """Replicate the seed-independent ok parts of an earlier call; settle the others."""
+        for spec in done_ok:
+            g = self.group[spec.run_id]
+            if not self.siblings.get(g):
+                continue
+            info = read_part_info(self.parts, spec.run_id)
+            if info and info.get("manifest", {}).get("seed_independent"):
+                self._replicate(spec, todo)
+            else:
+                self.settled.add(g)
 
-def _replicate(source: RunSpec, group: list[RunSpec], parts: Path, report: SweepReport,
-               todo: deque[RunSpec]) -> None:
-    """Replicate ``source``'s part for every run of its group still to be submitted."""
-    waiting = {s.run_id for s in todo}
-    for sib in list(group):
-        if sib.run_id == source.run_id:
-            group.remove(sib)
-        elif sib.run_id in waiting:
-            write_replica(parts, source, sib)
-            todo.remove(sib)
-            group.remove(sib)
-            report.ok += 1
-            report.replicated += 1
+    def next_eligible(self, todo: deque[RunSpec],
+                      pending: dict[Future, RunSpec]) -> RunSpec | None:
+        """Take the first run of ``todo`` whose group has no run in flight (a run in flight
+        may turn out seed-independent and make the others replicas) or is settled, or
+        None."""
+        busy = {self.group[s.run_id] for s in pending.values()} - self.settled
+        for i, spec in enumerate(todo):
+            if self.group[spec.run_id] not in busy:
+                del todo[i]
+                return spec
+        return None
+
+    def collected(self, spec: RunSpec, outcome: dict[str, Any], todo: deque[RunSpec]) -> None:
+        """A run's part is written: replicate it if it is seed-independent, else settle."""
+        if outcome["status"] == "ok" and outcome.get("manifest", {}).get("seed_independent"):
+            self._replicate(spec, todo)
+        else:
+            self.settled.add(self.group[spec.run_id])
+
+    def _replicate(self, source: RunSpec, todo: deque[RunSpec]) -> None:
+        """Replicate ``source``'s part for every run of its group still to be submitted."""
+        group = self.siblings.get(self.group[source.run_id], [])
+        waiting = {s.run_id for s in todo}
+        for sib in list(group):
+            if sib.run_id == source.run_id:
+                group.remove(sib)
+            elif sib.run_id in waiting:
+                write_replica(self.parts, source, sib)
+                todo.remove(sib)
+                group.remove(sib)
+                self.report.ok += 1
+                self.report.replicated += 1
 
 
 def _collect(fut: Future, spec: RunSpec, parts: Path, report: SweepReport,
-             todo: deque[RunSpec], siblings: dict[str, list[RunSpec]] | None = None,
-             group: dict[str, str] | None = None, settled: set[str] | None = None) -> bool:
+             todo: deque[RunSpec], reps: _Replicas | None = None) -> bool:
     """Handle one finished future; return True when the executor is broken."""
     if fut.cancelled():
         todo.appendleft(spec)
@@ -730,13 +740,8 @@ def _collect(fut: Future, spec: RunSpec, parts: Path, report: SweepReport,
         return False
     outcome = fut.result()
     write_part(parts, spec, outcome)
-    if siblings and group:
-        if outcome["status"] == "ok" and outcome.get("manifest", {}).get("seed_independent"):
-            g = siblings.get(group[spec.run_id])
-            if g:
-                _replicate(spec, g, parts, report, todo)
-        elif settled is not None:
-            settled.add(group[spec.run_id])
+    if reps is not None:
+        reps.collected(spec, outcome, todo)
     if outcome["status"] == "ok":
         report.ok += 1
     else:

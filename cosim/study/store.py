@@ -22,7 +22,7 @@ import os
 import shutil
 import socket
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -120,26 +120,13 @@ def write_replica(parts: Path, source: RunSpec, spec: RunSpec) -> None:
                     timing={"wall_time_s": 0.0, "replica_of": source.run_id})
     info.update(run_id=spec.run_id, trial=spec.trial, overrides=dict(spec.overrides),
                 wall_time_s=0.0, manifest=manifest)
-    body = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
-    tmp = parts / _tmp_name(spec.run_id)
-    tmp.mkdir()
-    try:
+
+    def copy_tables(tmp: Path) -> None:
         for f in sorted(src.iterdir()):
             if f.name != "run.json":
                 shutil.copyfile(f, tmp / f.name)
-        write_bytes(tmp / "run.json", body)
-        _fsync_dir(tmp)
-        try:
-            os.replace(tmp, parts / spec.run_id)
-        except OSError:
-            if not (parts / spec.run_id).is_dir():
-                raise
-            shutil.rmtree(tmp, ignore_errors=True)
-        _fsync_dir(parts)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    (parts / f"{spec.run_id}{FAILED}").unlink(missing_ok=True)
+
+    _write_ok_part(parts, spec.run_id, info, copy_tables)
 
 
 def write_part(parts: Path, spec: RunSpec, outcome: Mapping[str, Any]) -> None:
@@ -159,32 +146,42 @@ def write_part(parts: Path, spec: RunSpec, outcome: Mapping[str, Any]) -> None:
             "error": outcome["error"], "traceback": outcome["traceback"],
             "wall_time_s": outcome["wall_time_s"], "host": outcome.get("host", ""),
             "manifest": outcome.get("manifest", {})}
-    body = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
-    tmp = parts / _tmp_name(spec.run_id)
-    failed = parts / f"{spec.run_id}{FAILED}"
     if outcome["status"] != "ok":
-        write_bytes(failed, body, tmp=tmp)
+        body = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
+        write_bytes(parts / f"{spec.run_id}{FAILED}", body, tmp=parts / _tmp_name(spec.run_id))
         _fsync_dir(parts)
         return
     fmt = spec.scenario.output.format
+
+    def write_tables(folder: Path) -> None:
+        for name, df in outcome["tables"].items():
+            write_table(df, folder, name, fmt)
+
+    _write_ok_part(parts, spec.run_id, info, write_tables)
+
+
+def _write_ok_part(parts: Path, run_id: str, info: Mapping[str, Any],
+                   fill: Callable[[Path], None]) -> None:
+    """Write an ok part atomically: ``fill`` writes the tables into a temporary folder, then
+    ``run.json``, fsync, rename; a failure part of the run is removed (a retry that worked)."""
+    body = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
+    tmp = parts / _tmp_name(run_id)
     tmp.mkdir()
     try:
-        for name, df in outcome["tables"].items():
-            write_table(df, tmp, name, fmt)
+        fill(tmp)
         write_bytes(tmp / "run.json", body)
         _fsync_dir(tmp)
         try:
-            os.replace(tmp, parts / spec.run_id)
+            os.replace(tmp, parts / run_id)
         except OSError:
-            if not (parts / spec.run_id).is_dir():
+            if not (parts / run_id).is_dir():
                 raise
             shutil.rmtree(tmp, ignore_errors=True)  # a concurrent sweep wrote it first
         _fsync_dir(parts)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if failed.exists():  # a retried failure that now succeeded
-        failed.unlink(missing_ok=True)
+    (parts / f"{run_id}{FAILED}").unlink(missing_ok=True)
 
 
 def clean_stale_tmp(parts: Path) -> int:
