@@ -8,7 +8,9 @@ Reads ``<out-root>/<study>/`` (``metrics.csv``, and for the figure studies ``tim
 ``predictions.csv`` written by ``cosim merge --timeseries`` / ``--table predictions``), writes
 PNG figures to ``<docs>/figures/`` and ``<docs>/results/summary.md`` with every table (means with
 95 % t intervals over trials, paired differences within trials). Studies whose outputs are
-missing are skipped and listed.
+missing are skipped and listed; with ``--keep-missing`` their sections (and numbers) are kept
+from the existing ``summary.md`` / ``numbers.json`` instead, so that rerunning a few studies
+does not need the outputs of all the others.
 """
 
 from __future__ import annotations
@@ -255,10 +257,70 @@ def candidates_section(root: Path, numbers: dict) -> list[str]:
     return out
 
 
+# the heading that opens a study's section in summary.md ("## Study `name`" if not listed)
+SECTION_HEADINGS = {
+    "paper_fig4_ideal": "## Paper Fig. 4:",
+    "paper_fig5_per05": "## Paper Figs. 5-6:",
+    "paper_fig7_eb": "## Paper Fig. 7:",
+    "paper_fig3_prediction": "## Paper Fig. 3:",
+    "safety_ablation": "## Safety ablation",
+    "candidates": "## FORMULATION 9's rule",
+}
+
+
+def _heading(study: str) -> str:
+    return SECTION_HEADINGS.get(study, f"## Study `{study}`")
+
+
+def _sections(lines: list[str]) -> list[tuple[str, list[str]]]:
+    """Markdown lines split at the ``## `` headings: (heading, lines); the preamble's
+    heading is ''."""
+    out: list[tuple[str, list[str]]] = [("", [])]
+    for line in lines:
+        if line.startswith("## "):
+            out.append((line, []))
+        out[-1][1].append(line)
+    return out
+
+
+def keep_missing(new: list[str], old: list[str], missing: list[str]) -> tuple[list[str],
+                                                                             list[str]]:
+    """The new summary with the old summary's sections of the missing studies put back (in
+    their old place: after the section they followed), and the studies still missing."""
+    new_s = _sections(new)
+    have = {h for h, _ in new_s}
+    kept_studies, still = [], []
+    old_s = [(h, ls) for h, ls in _sections(old) if h and h != "## Not available"]
+    wanted = {}
+    for study in missing:
+        hit = [h for h, _ in old_s if h.startswith(_heading(study)) and h not in have]
+        if hit:
+            wanted[hit[0]] = study
+            kept_studies.append(study)
+        else:
+            still.append(study)
+    merged = list(new_s)
+    prev = ""
+    for h, ls in old_s:
+        if h in wanted:
+            at = next((i + 1 for i, (hh, _) in enumerate(merged) if hh == prev), len(merged))
+            merged.insert(at, (h, ls))
+        prev = h
+    out = [line for _, ls in merged for line in ls]
+    if kept_studies:
+        note = ("Sections kept from the previous summary (their outputs were not under the "
+                "report's --out-root this time): " + ", ".join(kept_studies) + ".")
+        out[4:4] = [note, ""]
+    return out, still
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out-root", default="out")
     p.add_argument("--docs", default="docs")
+    p.add_argument("--keep-missing", action="store_true",
+                   help="keep the existing summary's sections (and numbers) of studies whose "
+                        "outputs are missing")
     args = p.parse_args(argv)
     root, docs = Path(args.out_root), Path(args.docs)
     figs = docs / "figures"
@@ -444,7 +506,10 @@ def main(argv=None) -> int:
         missing.append("safety_ablation")
 
     # -- FORMULATION 9's candidates ------------------------------------------------------------
-    lines += candidates_section(root, numbers)
+    cand = candidates_section(root, numbers)
+    lines += cand
+    if not cand:
+        missing.append("candidates")
 
     # -- what-if studies --------------------------------------------------------------------
     whatif = {
@@ -528,12 +593,16 @@ def main(argv=None) -> int:
                                  f" {_diff(d.iloc[0], 1)} s")
             lines.append("")
 
+    summary, numbers_path = docs / "results" / "summary.md", docs / "results" / "numbers.json"
+    if args.keep_missing and summary.exists():
+        lines, missing = keep_missing(lines, summary.read_text().split("\n"), missing)
+        if numbers_path.exists():
+            numbers = {**json.loads(numbers_path.read_text()), **numbers}
     if missing:
         lines += ["## Not available", "", "No merged outputs for: " + ", ".join(missing), ""]
-    (docs / "results" / "summary.md").write_text("\n".join(lines))
-    (docs / "results" / "numbers.json").write_text(json.dumps(numbers, indent=2,
-                                                              sort_keys=True) + "\n")
-    print(f"wrote {docs / 'results' / 'summary.md'} and {len(list(figs.glob('*.png')))} "
+    summary.write_text("\n".join(lines))
+    numbers_path.write_text(json.dumps(numbers, indent=2, sort_keys=True) + "\n")
+    print(f"wrote {summary} and {len(list(figs.glob('*.png')))} "
           f"figures; missing: {', '.join(missing) or 'none'}")
     return 0
 

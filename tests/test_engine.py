@@ -138,6 +138,21 @@ def test_the_belief_mode_is_the_controllers_declaration():
     assert all(v.estimator.mode == v.controller.belief_mode for v in used.vehicles)
 
 
+
+def test_the_linear_baseline_drives_differently_with_beliefs_and_the_range_sensor():
+    # the sensor replaces the belief's gap and speed; use_beliefs must still matter: the
+    # feed-forward is then the input the belief predicts (a no-op before 2026-12-23)
+    runs = {}
+    for use in (False, True):
+        res = cosim.run(linear(duration_s=20.0, **{"channel.per": 0.5,
+                                                   "controller.linear.use_beliefs": use}))
+        assert res.scenario.sensor.enabled
+        ts = res.timeseries
+        runs[use] = ts[ts.vehicle == 1].u_mps2.to_numpy()
+    assert runs[False].shape == runs[True].shape
+    assert not np.array_equal(runs[False], runs[True])
+
+
 # -- collisions: stop, end, ghost ---------------------------------------------------------
 
 def _blind_linear(action: str, **overrides) -> cosim.Scenario:

@@ -7,7 +7,9 @@ bit-identical. The cases run with the first reading's settings
 collisions, ...), so the hashes keep holding after the defaults changed (issue 11): the old
 options reproduce the old outputs. The cases cover PER 0 / 0.5, r = 1 / 9, the SMPC and the
 linear baseline, a Gilbert-Elliott channel with uniform latency and the C-V2X IPG chain,
-predictions on.
+predictions on. One deliberate re-record since: ``linear_ipg_r2`` (2026-12-23), when
+``controller.linear.use_beliefs = true`` began to take the feed-forward from the belief's
+prediction instead of the last packet (every other case unchanged).
 
 Bit identity holds for one set of numerical libraries: when the installed numpy, scipy, piqp,
 simpy or pandas differ from the recorded ones the test is skipped (saying which), because a

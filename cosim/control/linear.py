@@ -11,10 +11,15 @@ u(k) = u(k-1) + (t_s / h) (-u(k-1) + kp e + kd e' + u_p), clipped to the input b
 The predecessor is known only through packets: by default (``use_beliefs = false``) the last
 packet's values are held (its speed, acceleration and input; its position dead-reckoned with its
 speed over the packet's age). With ``use_beliefs = true`` the controller uses the same belief as
-the MPC (the shared plan when fresh, the GP forecast on timeout). If the immediate predecessor
-is not an in-neighbor, the nearest heard predecessor p is used with the unheard vehicles between
-assumed to drive at the ego's speed (spacing (n - p)(d_s + l_v + h v)). A follower that hears no
-predecessor holds its speed (u = 0).
+the MPC (the shared plan when fresh, the GP forecast on timeout), for the feed-forward too: u_p
+is the input the belief's accelerations imply now (``a(1) = a(0) + t_s f (u - a(0))`` solved
+for u: the plan's input at the packet's age, or the GP forecast's), not the last packet's.
+(Before 2026-12-23 u_p was the last packet's input in both modes; with the range sensor, which
+replaces the belief's gap and speed, ``use_beliefs`` then changed nothing.)
+
+If the immediate predecessor is not an in-neighbor, the nearest heard predecessor p is used
+with the unheard vehicles between assumed to drive at the ego's speed (spacing
+(n - p)(d_s + l_v + h v)). A follower that hears no predecessor holds its speed (u = 0).
 
 With the onboard range sensor (``sensor.enabled``), the immediate predecessor's belief is
 re-anchored at the measured gap and speed (Ploeg's CACC measures them with a radar and takes
@@ -38,6 +43,9 @@ from ..vehicle import euler_rollout
 from .base import Command, Observation
 
 __all__ = ["LinearParams", "PloegController", "make_linear"]
+
+_FORECASTS = ("plan", "gp")
+"""Belief sources that forecast the sender (its input now is read off their accelerations)."""
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -93,7 +101,10 @@ class PloegController:
             e = d - n_ahead * (p.standstill_m + h * obs.v_mps)
             e_dot = (b.v_mps[0] - obs.v_mps) - n_ahead * h * obs.a_mps2
             u_p = b.u_mps2
-            if not math.isfinite(u_p):
+            if not math.isfinite(u_p) or (self.belief_mode == "predict"
+                                          and b.source in _FORECASTS):
+                # the input the belief predicts now: the driveline's a(1) = a(0) + t_s f
+                # (u - a(0)) solved for u
                 a0, a1 = b.a_mps2[0], b.a_mps2[1] if len(b.a_mps2) > 1 else b.a_mps2[0]
                 u_p = a0 + (a1 - a0) / (p.step_s * p.driveline_bandwidth_per_s)
             u = obs.u_prev_mps2 + (p.step_s / h) * (-obs.u_prev_mps2 + p.kp * e

@@ -27,7 +27,7 @@ class LinearConfig(Section):
     headway_s: float = param(-1.0, "controller time headway h; -1 = platoon.headway_s",
                              unit="s", ge=-1.0, le=5.0)
     use_beliefs: bool = param(False, "use the predicted belief (GP on loss) instead of "
-                              "holding the last packet")
+                              "holding the last packet, for the feed-forward input too")
 
     def _check(self, names: KeyNames) -> None:
         if self.headway_s != -1.0 and self.headway_s <= 0.0:
