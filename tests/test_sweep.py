@@ -647,6 +647,35 @@ def test_the_study_benchmark_schedules_recorded_runs_and_names_bad_parts(tmp_pat
         run_benchmark(parts="nope")
 
 
+
+def test_the_component_benchmark_times_every_part_and_removes_its_wrappers():
+    """``-o parts=components``: calls counted per named part of one (short) run; the library's
+    functions are the original ones afterwards (no timing asserted)."""
+    import importlib
+
+    from cosim.bench.study import COMPONENTS, report_markdown, run_benchmark
+
+    def current():
+        out = []
+        for _, module, path, _ in COMPONENTS:
+            owner = importlib.import_module(module)
+            *parents, name = path.split(".")
+            for part in parents:
+                owner = getattr(owner, part)
+            out.append(getattr(owner, name))
+        return out
+
+    before = current()
+    res = run_benchmark(parts="components", set="duration_s=2.0")
+    assert current() == before
+    rows = {r["part"]: r for r in res["components"]["rows"]}
+    assert rows["SMPC tick"]["calls"] == 9 * 20  # 9 followers x 20 ticks
+    assert rows["engine: every vehicle's control tick"]["calls"] == 10 * 20
+    assert rows["GP fits"]["calls"] == 20 and rows["leader MPC"]["calls"] == 20
+    assert rows["branch-and-bound"]["total_s"] <= rows["SMPC tick"]["total_s"]
+    assert "| · · branch-and-bound |" in report_markdown(res)
+
+
 # -- replicas of seed-independent runs ----------------------------------------------------------
 
 DETERMINISTIC = """\

@@ -16,12 +16,18 @@ Rows (each measured in this benchmark's processes; timings never go in tests):
   the ratio 50 / 10 (linear in vehicles: 5).
 * **Memory**: peak RSS of one fresh process running a 60 s and a 600 s run (PER 0.3, r = 3);
   the ratio (flat: 1).
+* **Components** (one run, PER 0.3, r = 5 unless ``set`` says otherwise, after a warm-up run in
+  the same process): the wall time spent in each named part of the simulator (wall-clock
+  wrappers around the functions for this run only, ~0.3 us per call; nested parts are inside
+  their parents' time), as a share of the run: where the time goes, without a profiler's
+  distortion of many small calls.
 * **Schedule** (no run): the makespan of a recorded study on ``jobs`` workers, its runs submitted
   in run-id order vs longest first, simulated from a runs table's recorded wall times
   (``schedule=<runs.csv>``).
 
 Run ``cosim bench study`` (options ``-o jobs=2 -o repeats=3 -o schedule=out/x/runs.csv
--o parts=sample,runs,vehicles,memory -o set="KEY=VALUE;KEY=VALUE"``); ``set`` applies scenario
+-o parts=sample,runs,vehicles,memory,components -o set="KEY=VALUE;KEY=VALUE"``; the default
+parts are all but ``components``); ``set`` applies scenario
 overrides to every measured run (e.g. ``controller.smpc.node_solver=daqp``), for an A/B of a
 lever against the defaults.
 """
@@ -46,7 +52,30 @@ __all__ = ["run_benchmark", "report_markdown", "makespan", "FIG7_PER", "FIG7_R"]
 FIG7_PER = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
 FIG7_R = tuple(range(1, 10))
 FIG7_TRIALS = 20
-PARTS = ("sample", "runs", "vehicles", "memory")
+PARTS = ("sample", "runs", "vehicles", "memory", "components")
+DEFAULT_PARTS = ("sample", "runs", "vehicles", "memory")
+
+COMPONENTS = (
+    # (label, module, attribute path, depth): depth = nesting in the table
+    ("engine: every vehicle's control tick", "cosim.engine", "Simulation._tick", 0),
+    ("SMPC tick", "cosim.control.smpc", "SMPCController.tick", 1),
+    ("MLD update (tick data write)", "cosim.control.mld.follower", "FollowerMLD.update", 2),
+    ("branch-and-bound", "cosim.solvers.bnb", "BranchAndBound.solve", 2),
+    ("presolve row split", "cosim.solvers.bnb", "split_rows", 3),
+    ("reduced problem fill", "cosim.solvers.presolve", "Reduction.fill", 3),
+    ("search", "cosim.solvers.search", "Search.run", 3),
+    ("PIQP node solves (bounds update + solve)", "cosim.solvers.nodes", "PIQPNodes.solve", 4),
+    ("PIQP data refresh (per tick)", "cosim.solvers.nodes", "PIQPNodes._refresh", 5),
+    ("rounding and repair", "cosim.solvers.search", "Search._candidate", 4),
+    ("beliefs", "cosim.parts.estimator", "Estimator.beliefs", 1),
+    ("range sensor", "cosim.parts.sensor", "RangeSensor.measure", 1),
+    ("leader MPC", "cosim.control.leader_mpc", "LeaderMPC.tick", 1),
+    ("engine: beacons", "cosim.engine", "Simulation._beacon", 0),
+    ("GP fits", "cosim.parts.sender", "GPFits.fit_due", 1),
+    ("plant step", "cosim.vehicle", "Plant.step", 0),
+)
+"""The timed parts of :func:`_components` (a module-level function named in ``module`` is
+wrapped where it is looked up)."""
 
 RUNS = (
     ("smpc, PER 0.6, r = 9", {"controller.name": "smpc", "channel.per": 0.6, "topology.r": 9}),
@@ -157,6 +186,52 @@ def _memory(extra: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def _components(extra: dict[str, Any]) -> dict[str, Any]:
+    """Wall time per named part of one run (see the module docstring), wrappers removed after."""
+    import importlib
+
+    from ..config import Scenario
+    from ..simulate import run
+
+    ov = {"controller.name": "smpc", "channel.per": 0.3, "topology.r": 5, **extra}
+    sc = Scenario().with_overrides(ov)
+    run(sc.with_overrides({"duration_s": 5.0}))  # warm-up: imports, caches
+    totals = [0.0] * len(COMPONENTS)
+    calls = [0] * len(COMPONENTS)
+    undo = []
+    pc = time.perf_counter
+
+    def timed(fn, i):
+        def wrapper(*a, **k):
+            t0 = pc()
+            try:
+                return fn(*a, **k)
+            finally:
+                totals[i] += pc() - t0
+                calls[i] += 1
+        return wrapper
+
+    try:
+        for i, (_, module, path, _) in enumerate(COMPONENTS):
+            owner = importlib.import_module(module)
+            *parents, name = path.split(".")
+            for part in parents:
+                owner = getattr(owner, part)
+            fn = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
+            undo.append((owner, name, fn))
+            setattr(owner, name, timed(fn, i))
+        t0 = pc()
+        run(sc)
+        wall = pc() - t0
+    finally:
+        for owner, name, fn in reversed(undo):
+            setattr(owner, name, fn)
+    rows = [{"part": label, "depth": depth, "total_s": totals[i], "calls": calls[i],
+             "share": totals[i] / wall, "us_per_call": 1e6 * totals[i] / max(calls[i], 1)}
+            for i, (label, _, _, depth) in enumerate(COMPONENTS)]
+    return {"overrides": ov, "wall_s": wall, "rows": rows}
+
+
 def _schedule(path: str, jobs: int) -> dict[str, Any]:
     from ..study.runner import read_run_times
 
@@ -171,7 +246,7 @@ def _schedule(path: str, jobs: int) -> dict[str, Any]:
 
 
 def run_benchmark(quick: bool = False, jobs: int | str = 2, repeats: int | str = 3,
-                  schedule: str = "", parts: str = ",".join(PARTS), set: str = "") -> dict:
+                  schedule: str = "", parts: str = ",".join(DEFAULT_PARTS), set: str = "") -> dict:
     """Measure the chosen parts (see the module docstring)."""
     extra = _overrides(set)
     jobs = int(jobs)
@@ -197,6 +272,8 @@ def run_benchmark(quick: bool = False, jobs: int | str = 2, repeats: int | str =
         res["vehicles"] = {"n10_s": w10, "n50_s": w50, "ratio": w50 / w10}
     if "memory" in chosen:
         res["memory"] = _memory(extra)
+    if "components" in chosen:
+        res["components"] = _components(extra)
     return res
 
 
@@ -241,6 +318,18 @@ def report_markdown(result: dict) -> str:
         if len(m) == 2:
             lines.append(f"| ratio 600 s / 60 s | | "
                          f"{m[1]['peak_rss_mib'] / m[0]['peak_rss_mib']:.2f} |")
+        lines.append("")
+    c = result.get("components")
+    if c:
+        lines += ["Where one run's time goes (" + ", ".join(f"`{k} = {v}`" for k, v in
+                                                         c["overrides"].items())
+                  + f"; {c['wall_s']:.2f} s; nested parts are inside their parents):", "",
+                  "| part | share of the run | total [s] | calls | per call [us] |",
+                  "|---|---:|---:|---:|---:|"]
+        for r in c["rows"]:
+            pad = "· " * r["depth"]
+            lines.append(f"| {pad}{r['part']} | {r['share']:.1%} | {r['total_s']:.3f} | "
+                         f"{r['calls']} | {r['us_per_call']:.1f} |")
         lines.append("")
     sc = result.get("schedule")
     if sc:
