@@ -283,10 +283,11 @@ def _sections(lines: list[str]) -> list[tuple[str, list[str]]]:
     return out
 
 
-def keep_missing(new: list[str], old: list[str], missing: list[str]) -> tuple[list[str],
-                                                                             list[str]]:
-    """The new summary with the old summary's sections of the missing studies put back (in
-    their old place: after the section they followed), and the studies still missing."""
+def keep_missing(new: list[str], old: list[str], missing: list[str],
+                 order: list[str] | None = None) -> tuple[list[str], list[str]]:
+    """The new summary with the old summary's sections of the missing studies put back, and
+    the studies still missing. The sections follow ``order`` (study names, the report's own
+    order); without it a kept section goes after the one it followed in the old summary."""
     new_s = _sections(new)
     have = {h for h, _ in new_s}
     kept_studies, still = [], []
@@ -306,6 +307,12 @@ def keep_missing(new: list[str], old: list[str], missing: list[str]) -> tuple[li
             at = next((i + 1 for i, (hh, _) in enumerate(merged) if hh == prev), len(merged))
             merged.insert(at, (h, ls))
         prev = h
+    if order:
+        def rank(section):
+            h = section[0]
+            return next((i for i, st in enumerate(order) if h.startswith(_heading(st))),
+                        len(order))
+        merged = merged[:1] + sorted(merged[1:], key=rank)
     out = [line for _, ls in merged for line in ls]
     if kept_studies:
         note = ("Sections kept from the previous summary (their outputs were not under the "
@@ -595,7 +602,9 @@ def main(argv=None) -> int:
 
     summary, numbers_path = docs / "results" / "summary.md", docs / "results" / "numbers.json"
     if args.keep_missing and summary.exists():
-        lines, missing = keep_missing(lines, summary.read_text().split("\n"), missing)
+        order = ["paper_fig4_ideal", "paper_fig5_per05", "paper_fig7_eb",
+                 "paper_fig3_prediction", "safety_ablation", "candidates", *whatif]
+        lines, missing = keep_missing(lines, summary.read_text().split("\n"), missing, order)
         if numbers_path.exists():
             numbers = {**json.loads(numbers_path.read_text()), **numbers}
     if missing:

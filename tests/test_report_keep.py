@@ -30,3 +30,11 @@ def test_nothing_missing_changes_nothing():
     new = ["# T", "", "d", "", "## Study `latency`", "new"]
     out, still = _report().keep_missing(new, ["# T", "", "## Study `latency`", "old"], [])
     assert out == new and still == []
+
+
+def test_the_report_order_wins_over_the_old_place():
+    old = ["# T", "", "d", "", "## Study `b`", "b", "## Study `c`", "c"]
+    new = ["# T", "", "d", "", "## Study `a`", "a"]
+    out, _ = _report().keep_missing(new, old, ["b", "c"], order=["b", "a", "c"])
+    assert [line for line in out if line.startswith("## ")] == [
+        "## Study `b`", "## Study `a`", "## Study `c`"]
