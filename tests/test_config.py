@@ -39,6 +39,8 @@ def test_defaults_are_the_papers_fig4_experiment():
     # FORMULATION 9's rule applied again with the safe-stopping check (docs/model.md)
     assert sc.gp.mean == "centred" and smpc.gap_constraint == "nominal"
     assert smpc.safe_stop and smpc.eb_predict_margin_m == 0.1
+    # DAQP at the nodes (issue 12: 10 % faster on the Fig. 7 sample, same optima)
+    assert smpc.node_solver == "daqp"
 
 
 def test_the_first_reading_preset_restores_every_legacy_default():
@@ -51,6 +53,7 @@ def test_the_first_reading_preset_restores_every_legacy_default():
     assert (smpc.slack_linear_weight, smpc.gap_constraint, smpc.terminal_safety,
             smpc.hop_decay, smpc.eb_hold_below_guard) == (1000.0, "nominal", False, 1.0, False)
     assert (smpc.safe_stop, smpc.eb_predict_margin_m) == (False, 0.0)
+    assert smpc.node_solver == "piqp"
     assert sc.leader.input_min_mps2 == 0.0
     assert (sc.collision.action, sc.collision.eb_after_collision) == ("ghost", True)
     assert sc.output.safety_metrics is False

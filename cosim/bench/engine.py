@@ -25,9 +25,9 @@ CASES = (
                                       "channel.per": 0.6}),
     ("smpc, 9-look-ahead, PER 0.6", {"controller.name": "smpc", "topology.r": 9,
                                       "channel.per": 0.6}),
-    ("smpc (DAQP nodes), 9-look-ahead, PER 0.6",
+    ("smpc (PIQP nodes), 9-look-ahead, PER 0.6",
      {"controller.name": "smpc", "topology.r": 9, "channel.per": 0.6,
-      "controller.smpc.node_solver": "daqp"}),
+      "controller.smpc.node_solver": "piqp"}),
 )
 
 

@@ -55,9 +55,10 @@ class SMPCController:
     node_limit : int
         Branch-and-bound node limit per tick (the best incumbent is applied and flagged).
     node_solver : str
-        QP solver at the nodes, a key of :data:`cosim.solvers.NODE_SOLVERS` (``piqp``,
-        ``daqp``). With a slack weight above 1e3 PIQP's solves are also accepted at a relative
-        duality gap (:data:`NODE_GAP_REL`).
+        QP solver at the nodes, a key of :data:`cosim.solvers.NODE_SOLVERS`: ``daqp``
+        (default; its verdicts other than solved are re-solved by PIQP) or ``piqp``. With a
+        slack weight above 1e3 PIQP's solves are also accepted at a relative duality gap
+        (:data:`NODE_GAP_REL`).
 
     Raises
     ------
@@ -79,7 +80,7 @@ class SMPCController:
 
     def __init__(self, vehicle: int, in_neighbors: tuple[int, ...],
                  params: MLDParams | None = None, *, node_limit: int = 5000,
-                 node_solver: str = "piqp"):
+                 node_solver: str = "daqp"):
         params = params if params is not None else MLDParams()
         _check_node_solver(node_solver)
         self.vehicle = int(vehicle)
