@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+import cosim
 from cosim.cli import main
 from cosim.config import ConfigError, Scenario
 from cosim.control.base import Belief, Observation
@@ -316,3 +317,16 @@ def test_leader_input_min_is_the_leaders_braking_limit() -> None:
     assert min_input(gentle) == pytest.approx(-2.5, abs=1e-6)
     same = sc.with_overrides({"platoon.input_min_mps2": -3.0})
     assert leader_input_min_mps2(same) == -3.0  # 0 = the followers' bound
+
+
+@pytest.mark.slow
+def test_daqp_nodes_do_not_carry_a_stale_warm_start_into_the_next_tick_or_node():
+    """DAQP nodes warm-started from the previous solve's active set (its default when the
+    constraint types are not given again) returned wrong node solutions: this run had a
+    5,000-node tick (vehicle 4) that a fresh model solves at the root. The active set is
+    reset at every tick and node now."""
+    sc = Scenario().with_overrides({"channel.per": 0.3, "topology.r": 5, "trial": 13})
+    assert sc.controller.smpc.node_solver == "daqp"
+    res = cosim.run(sc)
+    assert res.metric("node_limit_ticks") == 0.0
+    assert res.metric("collisions") == 0.0

@@ -89,9 +89,9 @@ class SMPCConfig(Section):
                                       "t_s) forbids accelerating: u(k) <= 0")
     node_limit: int = param(5000, "branch-and-bound node limit per tick (best incumbent "
                             "returned and flagged)", ge=1, le=10_000_000)
-    node_solver: str = param("daqp", "QP solver at the nodes: DAQP (dual active set, warm "
-                             "started; its verdicts other than solved re-solved by PIQP) or "
-                             "PIQP alone (the default until 2026-12-23)",
+    node_solver: str = param("daqp", "QP solver at the nodes: DAQP (dual active set; its "
+                             "verdicts other than solved re-solved by PIQP) or PIQP alone (the "
+                             "default until 2026-12-23)",
                              choices=("piqp", "daqp"))
 
     def _check(self, names: KeyNames) -> None:

@@ -7,8 +7,8 @@ uses (``controller.smpc.node_solver``) to the adapter classes:
 
 * ``piqp`` (:class:`PIQPNodes`): the reference, always installed; also the referee of every
   other adapter's verdicts;
-* ``daqp`` (:class:`DAQPNodes`): DAQP's dual active-set solver, warm-started across nodes; an
-  optional extra (``pip install 'cosim[daqp]'``).
+* ``daqp`` (:class:`DAQPNodes`): DAQP's dual active-set solver, cold-started at every node; a
+  core dependency since it became the default node solver (2026-12-23).
 
 :class:`RefereedNodes` is what the search calls: the chosen adapter first; every verdict other
 than "solved" (infeasible, failed) is re-solved by PIQP, and a PIQP failure (in practice an
@@ -230,7 +230,8 @@ class PIQPNodes:
 
 
 class DAQPNodes:
-    """DAQP (dual active set, warm-started across nodes); needs the optional ``daqp`` package.
+    """DAQP (dual active set, cold-started at every node: a warm start from the previous
+    solve's active set returned wrong node solutions on rare ticks); a core dependency.
 
     Parameters
     ----------
@@ -292,7 +293,11 @@ class DAQPNodes:
             self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
             self._setup = True
         else:
-            self.model.update(H=H, f=f, A=self._Acat, bupper=self._bu, blower=self._bl)
+            # the constraint types given again: without them DAQP warm-starts the new tick's
+            # data from the previous solve's active set, which left it on wrong node solutions
+            # (5,000-node ticks that a fresh model solves at the root)
+            self.model.update(H=H, f=f, A=self._Acat, bupper=self._bu, blower=self._bl,
+                              sense=self._sense)
         self.stale = False
 
     def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, float]:
@@ -302,7 +307,7 @@ class DAQPNodes:
         n = self._n
         np.minimum(ub, 1e30, out=self._bu[:n])
         np.maximum(lb, -1e30, out=self._bl[:n])
-        self.model.update(bupper=self._bu, blower=self._bl)
+        self.model.update(bupper=self._bu, blower=self._bl, sense=self._sense)
         x, _, flag, _ = self.model.solve()
         if flag >= 1:
             return OK, np.array(x, copy=True), _INF
