@@ -39,7 +39,7 @@ def test_defaults_are_the_papers_fig4_experiment():
     # FORMULATION 9's rule applied again with the safe-stopping check (docs/model.md)
     assert sc.gp.mean == "centred" and smpc.gap_constraint == "nominal"
     assert smpc.safe_stop and smpc.eb_predict_margin_m == 0.1
-    # DAQP at the nodes (issue 12: 10 % faster on the Fig. 7 sample, same optima)
+    # DAQP at the nodes (issue 12: 8 % faster on the Fig. 7 sample, same optima)
     assert smpc.node_solver == "daqp"
 
 

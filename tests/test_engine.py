@@ -138,7 +138,6 @@ def test_the_belief_mode_is_the_controllers_declaration():
     assert all(v.estimator.mode == v.controller.belief_mode for v in used.vehicles)
 
 
-
 def test_the_linear_baseline_drives_differently_with_beliefs_and_the_range_sensor():
     # the sensor replaces the belief's gap and speed; use_beliefs must still matter: the
     # feed-forward is then the input the belief predicts (a no-op before 2026-12-23)

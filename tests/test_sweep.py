@@ -647,23 +647,13 @@ def test_the_study_benchmark_schedules_recorded_runs_and_names_bad_parts(tmp_pat
         run_benchmark(parts="nope")
 
 
-
 def test_the_component_benchmark_times_every_part_and_removes_its_wrappers():
     """``-o parts=components``: calls counted per named part of one (short) run; the library's
     functions are the original ones afterwards (no timing asserted)."""
-    import importlib
-
-    from cosim.bench.study import COMPONENTS, report_markdown, run_benchmark
+    from cosim.bench.study import COMPONENTS, component_target, report_markdown, run_benchmark
 
     def current():
-        out = []
-        for _, module, path, _ in COMPONENTS:
-            owner = importlib.import_module(module)
-            *parents, name = path.split(".")
-            for part in parents:
-                owner = getattr(owner, part)
-            out.append(getattr(owner, name))
-        return out
+        return [getattr(*component_target(module, path)) for _, module, path, _ in COMPONENTS]
 
     before = current()
     res = run_benchmark(parts="components", set="duration_s=2.0")

@@ -186,10 +186,19 @@ def _memory(extra: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
-def _components(extra: dict[str, Any]) -> dict[str, Any]:
-    """Wall time per named part of one run (see the module docstring), wrappers removed after."""
+def component_target(module: str, path: str) -> tuple[Any, str]:
+    """The object that holds component ``path`` of ``module`` and the attribute's name."""
     import importlib
 
+    owner = importlib.import_module(module)
+    *parents, name = path.split(".")
+    for part in parents:
+        owner = getattr(owner, part)
+    return owner, name
+
+
+def _components(extra: dict[str, Any]) -> dict[str, Any]:
+    """Wall time per named part of one run (see the module docstring), wrappers removed after."""
     from ..config import Scenario
     from ..simulate import run
 
@@ -213,10 +222,7 @@ def _components(extra: dict[str, Any]) -> dict[str, Any]:
 
     try:
         for i, (_, module, path, _) in enumerate(COMPONENTS):
-            owner = importlib.import_module(module)
-            *parents, name = path.split(".")
-            for part in parents:
-                owner = getattr(owner, part)
+            owner, name = component_target(module, path)
             fn = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
             undo.append((owner, name, fn))
             setattr(owner, name, timed(fn, i))

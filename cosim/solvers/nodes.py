@@ -293,11 +293,7 @@ class DAQPNodes:
             self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
             self._setup = True
         else:
-            # the constraint types given again: without them DAQP warm-starts the new tick's
-            # data from the previous solve's active set, which left it on wrong node solutions
-            # (5,000-node ticks that a fresh model solves at the root)
-            self.model.update(H=H, f=f, A=self._Acat, bupper=self._bu, blower=self._bl,
-                              sense=self._sense)
+            self.model.update(H=H, f=f, A=self._Acat, bupper=self._bu, blower=self._bl)
         self.stale = False
 
     def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, float]:
@@ -307,6 +303,9 @@ class DAQPNodes:
         n = self._n
         np.minimum(ub, 1e30, out=self._bu[:n])
         np.maximum(lb, -1e30, out=self._bl[:n])
+        # the constraint types given again at every solve: without them DAQP warm-starts from
+        # the previous solve's active set (of another node or tick), which left it on wrong node
+        # solutions (5,000-node ticks that a fresh model solves at the root)
         self.model.update(bupper=self._bu, blower=self._bl, sense=self._sense)
         x, _, flag, _ = self.model.solve()
         if flag >= 1:
