@@ -264,6 +264,10 @@ class GPConfig(_Section):
     noise_bounds_mps: tuple[float, ...] = param([1e-3, 2.0], "bounds of the noise std",
                                                 unit="m/s", gt=0.0, le=100.0)
     max_iter: int = param(50, "conjugate-gradient iterations per fit", ge=1, le=1000)
+    gtol: float = param(1e-5, "the fit stops when the LOO objective's projected gradient with "
+                        "respect to the log-parameters is at most this (infinity norm); a "
+                        "start already within it is kept without any CG iteration",
+                        unit="nats", gt=0.0, le=1.0)
     seed_grid: bool = param(True, "also start the CG from the best point of a coarse grid "
                             "when it beats the warm start (the LOO objective of 5 samples is "
                             "often bimodal); false = the paper's plain warm-started CG")

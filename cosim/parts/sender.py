@@ -79,6 +79,7 @@ class GPFits:
                 gamma_init_s=g.gamma_init_s, noise_init_mps=g.noise_init_mps,
                 gamma_bounds_s=tuple(g.gamma_bounds_s),
                 noise_bounds_mps=tuple(g.noise_bounds_mps), max_iter=g.max_iter,
+                gtol=g.gtol,
                 **({} if g.seed_grid else {"grid_points": None}))
         n_par = self.n_params
         speeds = np.stack([s.samples for s in due])
