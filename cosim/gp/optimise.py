@@ -66,6 +66,11 @@ _NO_BRACKET.setflags(write=False)
 # ``if _any(mask)`` for ``if mask.any()`` on the 1-D bool masks of the CG loop, which tests a dozen
 # per round: np.count_nonzero costs a third of ndarray.any (no reduction machinery)
 _any = np.count_nonzero
+# row-wise reductions as direct ufunc reductions: ndarray.max(1) etc. are these very calls behind
+# a Python wrapper (the same results, bit for bit)
+_row_max = np.maximum.reduce
+_row_min = np.minimum.reduce
+_row_any = np.logical_or.reduce
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -189,7 +194,7 @@ def minimise_batch(
     bsize = x0.shape[0]
     # a start that is already optimal (e.g. a warm start at steady state) needs no CG
     act = ((x0 <= lower + _BOUND_TOL) & (g0 > 0)) | ((x0 >= upper - _BOUND_TOL) & (g0 < 0))
-    done = np.abs(np.where(act, 0.0, g0)).max(1) <= options.gtol
+    done = _row_max(np.abs(np.where(act, 0.0, g0)), 1) <= options.gtol
     if (done & np.isfinite(f0)).all():
         return CGResult(
             x=x0.copy(),
@@ -207,7 +212,7 @@ def minimise_batch(
 def _max_step(x: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Largest step along ``d`` that keeps ``x`` inside the box, per row."""
     room = (np.where(d > 0, hi, lo) - x) / d  # (called under np.errstate(all="ignore"))
-    return np.maximum(np.where(d != 0, room, np.inf).min(1), 0.0)
+    return np.maximum(_row_min(np.where(d != 0, room, np.inf), 1), 0.0)
 
 
 class _CG:
@@ -281,7 +286,7 @@ class _CG:
         x, g = self.x, self.g
         act = ((x <= self.lo_tol) & (g > 0)) | ((x >= self.hi_tol) & (g < 0))
         pg = np.where(act, 0.0, g)
-        conv = mask & (np.abs(pg).max(1) <= opts.gtol)
+        conv = mask & (_row_max(np.abs(pg), 1) <= opts.gtol)
         done = conv | (mask & (self.iters >= opts.max_iter))
         if _any(done):
             self.status[conv] = _CONVERGED  # the others keep MAX_ITER
@@ -294,7 +299,7 @@ class _CG:
         den = (pgp * pgp) @ ones
         pg2 = (pg * pg) @ ones
         num = pg2 - (pg * pgp) @ ones
-        rst = self.force_sd | (act != self.act_prev).any(1) | ~(den > 0)
+        rst = self.force_sd | _row_any(act != self.act_prev, 1) | ~(den > 0)
         beta = np.where(rst, 0.0, np.maximum(num, 0.0) / den)  # Polak-Ribiere+
         # (without a restart the frozen set is unchanged, and d_prev is 0 on it already)
         d = beta[:, None] * self.d_prev - pg
@@ -311,7 +316,7 @@ class _CG:
             rst = rst | poor
         # first trial: the Newton step along d for the Barzilai-Borwein curvature 1 / bb,
         # no variable changed by more than 1, inside the box
-        a0 = np.minimum(np.minimum(self.bb * -dp0 / dd, 1.0 / np.abs(d).max(1)), amax)
+        a0 = np.minimum(np.minimum(self.bb * -dp0 / dd, 1.0 / _row_max(np.abs(d), 1)), amax)
         m1 = mask[:, None]
         np.copyto(self.d, d, where=m1)
         np.copyto(self.pg, pg, where=m1)
@@ -361,22 +366,29 @@ class _CG:
                 np.copyto(hi, trial, where=up[:, None])
                 np.copyto(lo, trial, where=down[:, None])
                 np.copyto(self.lo_g, gt, where=down[:, None])
-                a1, f1, d1 = lo[:, 0], lo[:, 1], lo[:, 2]
-                a2, f2, d2 = hi[:, 0], hi[:, 1], hi[:, 2]
-                w = a2 - a1
-                # cubic through both ends (values and derivatives), Nocedal & Wright (3.59)
-                e1 = d1 + d2 - 3.0 * (f1 - f2) / (a1 - a2)
-                e2 = np.sqrt(e1 * e1 - d1 * d2)
-                itp = a2 - w * (d2 + e2 - e1) / (d2 - d1 + 2.0 * e2)
-                # safeguards: inside the bracket (near the low end only on a first backtrack,
-                # where the trial was too long); bisect when the bracket shrinks slowly
-                itp = np.where(np.isfinite(itp), itp, a1 + 0.25 * w)
-                itp = np.minimum(np.maximum(itp, a1 + np.where(a1 > 0, 0.1, 1e-3) * w),
-                                 a2 - 0.1 * w)  # fmt: skip
-                itp = np.where(w > 0.66 * w_old, a1 + 0.5 * w, itp)
+                a2 = hi[:, 0]
                 brk = a2 < np.inf
-                np.copyto(a_t, np.where(brk, itp, np.minimum(ext, self.amax)), where=pend)
-                gv = pend & ((self.ls_n >= opts.max_line_search) | (brk & (w <= 1e-12 * a2)))
+                gv = self.ls_n >= opts.max_line_search
+                if _any(pend & brk):
+                    a1, f1, d1 = lo[:, 0], lo[:, 1], lo[:, 2]
+                    f2, d2 = hi[:, 1], hi[:, 2]
+                    w = a2 - a1
+                    # cubic through both ends (values and derivatives), Nocedal & Wright (3.59)
+                    e1 = d1 + d2 - 3.0 * (f1 - f2) / (a1 - a2)
+                    e2 = np.sqrt(e1 * e1 - d1 * d2)
+                    itp = a2 - w * (d2 + e2 - e1) / (d2 - d1 + 2.0 * e2)
+                    # safeguards: inside the bracket (near the low end only on a first
+                    # backtrack, where the trial was too long); bisect when the bracket
+                    # shrinks slowly
+                    itp = np.where(np.isfinite(itp), itp, a1 + 0.25 * w)
+                    itp = np.minimum(np.maximum(itp, a1 + np.where(a1 > 0, 0.1, 1e-3) * w),
+                                     a2 - 0.1 * w)  # fmt: skip
+                    itp = np.where(w > 0.66 * w_old, a1 + 0.5 * w, itp)
+                    np.copyto(a_t, np.where(brk, itp, np.minimum(ext, self.amax)), where=pend)
+                    gv |= brk & (w <= 1e-12 * a2)
+                else:  # no pending row has a bracket yet: extrapolation only
+                    np.copyto(a_t, np.minimum(ext, self.amax), where=pend)
+                gv &= pend
                 if _any(gv):
                     giveup = gv
             if giveup is None:
