@@ -40,6 +40,8 @@ from .model import (
 __all__ = ["NegLOO", "loo_objective"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+# ndarray.sum is this very reduction behind a Python wrapper (the same result, bit for bit)
+_sum = np.add.reduce
 
 
 def _sq_dists(t: np.ndarray) -> np.ndarray:
@@ -91,13 +93,15 @@ def _neg_loo_batch(
     dg = kinv.reshape(bsize, n * n)[:, :: n + 1, None]  # (B, n, 1) diag(K^-1)
     b = a / dg
     ab = a * b  # a_i^2 / d_i
-    f = 0.5 * (ab - np.log(dg)).sum((1, 2)) + (0.5 * n * _LOG_2PI)
-    h2 = np.matmul(kinv, ((1.0 + ab) / dg) * kinv - 2.0 * (b * np.swapaxes(a, 1, 2)))
+    f = 0.5 * _sum(ab - np.log(dg), (1, 2)) + (0.5 * n * _LOG_2PI)
+    h2 = np.matmul(kinv, ((1.0 + ab) / dg) * kinv - 2.0 * (b * a.swapaxes(1, 2)))
     g = np.empty((bsize, p))
-    g[:, 0] = -(t1 * kr * h2).sum((1, 2))  # dK/dlog gamma = K_r D^2 / gamma^2 = -2 t1 K_r
-    g[:, 1] = noise2 * h2.reshape(bsize, n * n)[:, :: n + 1].sum(1)  # dK/dlog noise = 2 noise^2 I
+    # dK/dlog gamma = K_r D^2 / gamma^2 = -2 t1 K_r
+    np.negative(_sum(t1 * kr * h2, (1, 2)), out=g[:, 0])
+    # dK/dlog noise = 2 noise^2 I
+    np.multiply(noise2, _sum(h2.reshape(bsize, n * n)[:, :: n + 1], 1), out=g[:, 1])
     if p == 3:
-        g[:, 2] = (kr * h2).sum((1, 2))  # dK/dlog s = 2 K_r
+        g[:, 2] = _sum(kr * h2, (1, 2))  # dK/dlog s = 2 K_r
     return f, g
 
 
@@ -207,7 +211,7 @@ class NegLOO:
 
 def _sanitised(f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Non-finite objective or gradient: ``f = inf`` (worse than anything), ``g = 0``."""
-    finite = np.isfinite(f + g.sum(1))
+    finite = np.isfinite(f + _sum(g, 1))
     if np.count_nonzero(finite) < finite.size:  # (a third of the cost of (~finite).any())
         bad = ~finite
         f[bad] = np.inf
