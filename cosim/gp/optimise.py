@@ -291,7 +291,7 @@ class _CG:
         if _any(done):
             self.status[conv] = _CONVERGED  # the others keep MAX_ITER
             self.running &= ~done
-            mask = mask & ~done
+            mask = mask ^ done  # (done is a subset of mask)
             if not _any(mask):
                 return
         ones = self.ones_p
@@ -351,11 +351,11 @@ class _CG:
             dpt = (gt * d) @ self.ones_p
             armijo = ft <= f0 + _C1 * a_t * dp0 + self.eps_f  # False for inf
             acc = run & armijo & ((np.abs(dpt) <= -_C2 * dp0) | ((dpt < 0) & (a_t >= self.acap)))
-            pend = run & ~acc
+            pend = run ^ acc  # (acc is a subset of run)
             giveup = None
             if _any(pend):
                 up = pend & (~armijo | (dpt > 0))  # the trial becomes the high end
-                down = pend & ~up  # sufficient decrease, still descending: the new low end
+                down = pend ^ up  # sufficient decrease, still descending: the new low end
                 lo_a, lo_dp = lo[:, 0], lo[:, 2]
                 # extrapolation (no bracket yet): secant on the directional derivative
                 ext = a_t - dpt * (a_t - lo_a) / (dpt - lo_dp)
