@@ -425,9 +425,13 @@ class GPFitter:
         # its kernel (and so its rounding) by the shapes, and a row's fit must depend on that
         # row alone (bit for bit, whatever else is in the batch)
         prods = y[:, iu] * y[:, ju]
+        grid_m, grid_c = self._grid_m, self._grid_c
         best = np.empty(prods.shape[0], dtype=np.intp)
+        vals = np.empty(grid_c.shape)  # one buffer for every row's approximate LOO values
         for b in range(prods.shape[0]):
-            best[b] = (prods[b] @ self._grid_m + self._grid_c).argmax()  # approximate LOO
+            np.matmul(prods[b], grid_m, out=vals)
+            np.add(vals, grid_c, out=vals)
+            best[b] = vals.argmax()
         return self._grid_x[best]
 
     def fit_batch(self, speeds_mps: Any, init_params: Any = None) -> GPBatchFit:
@@ -510,7 +514,7 @@ class GPFitter:
         if n_start_evals:
             nevals += n_start_evals
         fb = status == _FALLBACK
-        if fb.any():
+        if np.count_nonzero(fb):
             x[fb] = x0[fb]
             seeded &= ~fb
         params = np.exp(x)
@@ -524,9 +528,10 @@ class GPFitter:
             kr *= (signal**2)[:, None, None]
         chol = cholesky_stacked(kr + (params[:, 1] ** 2)[:, None, None] * self._eye)
         jitter = np.zeros(bsize)
-        bad = ~np.isfinite(chol).all((1, 2))
-        for b in np.flatnonzero(bad):  # only possible for pathological bounds
-            chol[b], jitter[b] = _robust_cholesky(kr[b], params[b, 1] ** 2, signal[b] ** 2)
+        finite = np.isfinite(chol).all((1, 2))
+        if np.count_nonzero(finite) < bsize:  # only possible for pathological bounds
+            for b in np.flatnonzero(~finite):
+                chol[b], jitter[b] = _robust_cholesky(kr[b], params[b, 1] ** 2, signal[b] ** 2)
         linv = inv_stacked(chol)
         alpha = np.matmul(np.swapaxes(linv, 1, 2), np.matmul(linv, y[:, :, None]))[:, :, 0]
         loo = np.where(np.isfinite(f) & ~fb, -f, np.nan)

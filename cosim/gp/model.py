@@ -111,7 +111,7 @@ def _mean_coefficients(t: np.ndarray, v: np.ndarray, mean: str) -> np.ndarray:
     """Coefficients ``(c0, c1)`` of ``m(t) = c0 + c1 t`` for each row of ``v`` (..., n)."""
     coef = np.zeros(v.shape[:-1] + (2,))
     if mean == "centred":
-        coef[..., 0] = v.mean(axis=-1)
+        coef[..., 0] = np.add.reduce(v, axis=-1) / v.shape[-1]  # v.mean(-1) without its wrapper
     elif mean == "linear":
         tc = t - t.mean()
         stt = float(tc @ tc)
