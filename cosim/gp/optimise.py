@@ -73,6 +73,25 @@ _row_min = np.minimum.reduce
 _row_any = np.logical_or.reduce
 
 
+# Row reductions of the (B, p) arrays of the CG loop. For two variables (the GP fit) the reduction
+# of a row is one elementwise operation on its two columns, in the same order, at a fraction of a
+# reduction's setup cost: the same values bit for bit (a NaN may differ in its sign bit, which
+# nothing reads; the CG's arrays hold no NaN there).
+def _rmax(a: np.ndarray) -> np.ndarray:
+    """``a.max(1)`` of a 2-D array."""
+    return np.maximum(a[:, 0], a[:, 1]) if a.shape[1] == 2 else _row_max(a, 1)
+
+
+def _rmin(a: np.ndarray) -> np.ndarray:
+    """``a.min(1)`` of a 2-D array."""
+    return np.minimum(a[:, 0], a[:, 1]) if a.shape[1] == 2 else _row_min(a, 1)
+
+
+def _rany(a: np.ndarray) -> np.ndarray:
+    """``a.any(1)`` of a 2-D bool array."""
+    return a[:, 0] | a[:, 1] if a.shape[1] == 2 else _row_any(a, 1)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CGOptions:
     """Options of :func:`minimise_batch` (keyword-only, validated).
@@ -194,7 +213,7 @@ def minimise_batch(
     bsize = x0.shape[0]
     # a start that is already optimal (e.g. a warm start at steady state) needs no CG
     act = ((x0 <= lower + _BOUND_TOL) & (g0 > 0)) | ((x0 >= upper - _BOUND_TOL) & (g0 < 0))
-    done = _row_max(np.abs(np.where(act, 0.0, g0)), 1) <= options.gtol
+    done = _rmax(np.abs(np.where(act, 0.0, g0))) <= options.gtol
     if (done & np.isfinite(f0)).all():
         return CGResult(
             x=x0.copy(),
@@ -212,7 +231,7 @@ def minimise_batch(
 def _max_step(x: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Largest step along ``d`` that keeps ``x`` inside the box, per row."""
     room = (np.where(d > 0, hi, lo) - x) / d  # (called under np.errstate(all="ignore"))
-    return np.maximum(_row_min(np.where(d != 0, room, np.inf), 1), 0.0)
+    return np.maximum(_rmin(np.where(d != 0, room, np.inf)), 0.0)
 
 
 class _CG:
@@ -286,7 +305,7 @@ class _CG:
         x, g = self.x, self.g
         act = ((x <= self.lo_tol) & (g > 0)) | ((x >= self.hi_tol) & (g < 0))
         pg = np.where(act, 0.0, g)
-        conv = mask & (_row_max(np.abs(pg), 1) <= opts.gtol)
+        conv = mask & (_rmax(np.abs(pg)) <= opts.gtol)
         done = conv | (mask & (self.iters >= opts.max_iter))
         if _any(done):
             self.status[conv] = _CONVERGED  # the others keep MAX_ITER
@@ -299,7 +318,7 @@ class _CG:
         den = (pgp * pgp) @ ones
         pg2 = (pg * pg) @ ones
         num = pg2 - (pg * pgp) @ ones
-        rst = self.force_sd | _row_any(act != self.act_prev, 1) | ~(den > 0)
+        rst = self.force_sd | _rany(act != self.act_prev) | ~(den > 0)
         beta = np.where(rst, 0.0, np.maximum(num, 0.0) / den)  # Polak-Ribiere+
         # (without a restart the frozen set is unchanged, and d_prev is 0 on it already)
         d = beta[:, None] * self.d_prev - pg
@@ -316,7 +335,7 @@ class _CG:
             rst = rst | poor
         # first trial: the Newton step along d for the Barzilai-Borwein curvature 1 / bb,
         # no variable changed by more than 1, inside the box
-        a0 = np.minimum(np.minimum(self.bb * -dp0 / dd, 1.0 / _row_max(np.abs(d), 1)), amax)
+        a0 = np.minimum(np.minimum(self.bb * -dp0 / dd, 1.0 / _rmax(np.abs(d))), amax)
         m1 = mask[:, None]
         np.copyto(self.d, d, where=m1)
         np.copyto(self.pg, pg, where=m1)
