@@ -211,7 +211,9 @@ class NegLOO:
 
 def _sanitised(f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Non-finite objective or gradient: ``f = inf`` (worse than anything), ``g = 0``."""
-    finite = np.isfinite(f + _sum(g, 1))
+    # (two parameters: the row sum as one addition of the columns, the same value up to the sign
+    # of a zero, which finiteness does not see)
+    finite = np.isfinite(f + (g[:, 0] + g[:, 1] if g.shape[1] == 2 else _sum(g, 1)))
     if np.count_nonzero(finite) < finite.size:  # (a third of the cost of (~finite).any())
         bad = ~finite
         f[bad] = np.inf
