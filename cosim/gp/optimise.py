@@ -19,6 +19,7 @@ meets the gradient test cost no iteration (when every row does, nothing but that
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
@@ -234,6 +235,68 @@ def _max_step(x: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> n
     return np.maximum(_rmin(np.where(d != 0, room, np.inf)), 0.0)
 
 
+def _div(a: float, b: float) -> float:
+    """``a / b`` of Python floats as numpy divides float64: +-inf or nan for a zero divisor."""
+    if b == 0.0:
+        if a != a or a == 0.0:
+            return math.nan
+        return math.inf if (a > 0.0) == (math.copysign(1.0, b) > 0.0) else -math.inf
+    return a / b
+
+
+def _ls_step(
+    at: float, ft: float, dpt: float, low: list[float], high: list[float], up: bool, amax: float
+) -> tuple[float, bool]:
+    """Next trial step of one row's line search after a trial that was not accepted.
+
+    ``at, ft, dpt`` are the trial's step, value and directional derivative, ``low`` and ``high``
+    the bracket ends ``(a, f, dphi)`` before the trial (``high`` is ``_NO_BRACKET`` before the
+    first bracket), ``up`` whether the trial becomes the high end (else the low end), ``amax``
+    the longest step inside the box. Returns the next trial step and whether the bracket has
+    shrunk to nothing (give up). Extrapolation without a bracket: secant on the directional
+    derivative; with one: the cubic through both ends (values and derivatives, Nocedal &
+    Wright (3.59)), safeguarded inside the bracket (near the low end only on a first
+    backtrack, where the trial was too long), bisection when the bracket shrinks slowly.
+
+    The arithmetic is the batch form's, operation for operation on IEEE doubles (Python floats
+    round exactly as float64 arrays do): ``np.maximum(a, b)`` is ``a if a > b or a != a else
+    b`` (likewise ``np.minimum``), a division by zero gives what numpy gives (:func:`_div`),
+    the square root of a negative number nan; so the steps are the vectorised ones bit for bit.
+    """
+    la, lf, ldp = low
+    if dpt > ldp:
+        ext = at - _div(dpt * (at - la), dpt - ldp)
+        bound = 2.0 * at
+        ext = ext if ext > bound or ext != ext else bound
+        bound = 50.0 * at
+        ext = ext if ext < bound or ext != ext else bound
+    else:
+        ext = 8.0 * at
+    w_old = high[0] - la  # inf before the first bracket
+    if up:
+        a1, f1, d1 = la, lf, ldp
+        a2, f2, d2 = at, ft, dpt
+    else:
+        a1, f1, d1 = at, ft, dpt
+        a2, f2, d2 = high
+    if not a2 < math.inf:  # no bracket yet
+        return (ext if ext < amax or ext != ext else amax), False
+    w = a2 - a1
+    e1 = d1 + d2 - _div(3.0 * (f1 - f2), a1 - a2)
+    disc = e1 * e1 - d1 * d2
+    e2 = math.sqrt(disc) if disc >= 0.0 else math.nan
+    itp = a2 - _div(w * (d2 + e2 - e1), d2 - d1 + 2.0 * e2)
+    if not math.isfinite(itp):
+        itp = a1 + 0.25 * w
+    bound = a1 + (0.1 if a1 > 0 else 1e-3) * w
+    itp = itp if itp > bound or itp != itp else bound
+    bound = a2 - 0.1 * w
+    itp = itp if itp < bound or itp != itp else bound
+    if w > 0.66 * w_old:
+        itp = a1 + 0.5 * w
+    return itp, w <= 1e-12 * a2
+
+
 class _CG:
     """Projected Polak-Ribiere+ conjugate gradient, vectorised over batch rows.
 
@@ -297,7 +360,6 @@ class _CG:
         self.lo_g = zeros_p.copy()
         self.a_t = np.zeros(bsize)
         self.ls_n = np.zeros(bsize, dtype=np.int64)
-        self.trial = np.zeros((bsize, 3))
 
     def _direction(self, mask: np.ndarray) -> None:
         """Convergence test, new search direction and first trial step for the ``mask`` rows."""
@@ -357,7 +419,7 @@ class _CG:
         lo_b, hi_b = self.lower, self.upper
         self._direction(self.running.copy())
         max_rounds = (opts.max_iter + 2) * (opts.max_line_search + 1)
-        x, d, lo, hi, trial = self.x, self.d, self.lo, self.hi, self.trial
+        x, d, lo, hi = self.x, self.d, self.lo, self.hi
         for _ in range(max_rounds):
             run = self.running
             if not _any(run):
@@ -373,43 +435,30 @@ class _CG:
             pend = run ^ acc  # (acc is a subset of run)
             giveup = None
             if _any(pend):
-                up = pend & (~armijo | (dpt > 0))  # the trial becomes the high end
-                down = pend ^ up  # sufficient decrease, still descending: the new low end
-                lo_a, lo_dp = lo[:, 0], lo[:, 2]
-                # extrapolation (no bracket yet): secant on the directional derivative
-                ext = a_t - dpt * (a_t - lo_a) / (dpt - lo_dp)
-                ext = np.where(dpt > lo_dp, np.minimum(np.maximum(ext, 2.0 * a_t), 50.0 * a_t),
-                               8.0 * a_t)  # fmt: skip
-                w_old = hi[:, 0] - lo_a  # inf before the first bracket
-                trial[:, 0], trial[:, 1], trial[:, 2] = a_t, ft, dpt
-                np.copyto(hi, trial, where=up[:, None])
-                np.copyto(lo, trial, where=down[:, None])
-                np.copyto(self.lo_g, gt, where=down[:, None])
-                a2 = hi[:, 0]
-                brk = a2 < np.inf
-                gv = self.ls_n >= opts.max_line_search
-                if _any(pend & brk):
-                    a1, f1, d1 = lo[:, 0], lo[:, 1], lo[:, 2]
-                    f2, d2 = hi[:, 1], hi[:, 2]
-                    w = a2 - a1
-                    # cubic through both ends (values and derivatives), Nocedal & Wright (3.59)
-                    e1 = d1 + d2 - 3.0 * (f1 - f2) / (a1 - a2)
-                    e2 = np.sqrt(e1 * e1 - d1 * d2)
-                    itp = a2 - w * (d2 + e2 - e1) / (d2 - d1 + 2.0 * e2)
-                    # safeguards: inside the bracket (near the low end only on a first
-                    # backtrack, where the trial was too long); bisect when the bracket
-                    # shrinks slowly
-                    itp = np.where(np.isfinite(itp), itp, a1 + 0.25 * w)
-                    itp = np.minimum(np.maximum(itp, a1 + np.where(a1 > 0, 0.1, 1e-3) * w),
-                                     a2 - 0.1 * w)  # fmt: skip
-                    itp = np.where(w > 0.66 * w_old, a1 + 0.5 * w, itp)
-                    np.copyto(a_t, np.where(brk, itp, np.minimum(ext, self.amax)), where=pend)
-                    gv |= brk & (w <= 1e-12 * a2)
-                else:  # no pending row has a bracket yet: extrapolation only
-                    np.copyto(a_t, np.minimum(ext, self.amax), where=pend)
-                gv &= pend
-                if _any(gv):
-                    giveup = gv
+                # the bracket update and the next trial step of each pending row (a few per
+                # round) in Python floats: see _ls_step
+                max_ls, lo_g = opts.max_line_search, self.lo_g
+                a_l, ft_l, dpt_l, arm_l = a_t.tolist(), ft.tolist(), dpt.tolist(), armijo.tolist()
+                lo_l, hi_l = lo.tolist(), hi.tolist()
+                amax_l, ls_l = self.amax.tolist(), self.ls_n.tolist()
+                gv = None
+                for r in np.flatnonzero(pend).tolist():
+                    at, f_t, dp = a_l[r], ft_l[r], dpt_l[r]
+                    # the trial becomes the high end, or (sufficient decrease, still
+                    # descending) the new low end
+                    up = not arm_l[r] or dp > 0.0
+                    a_new, give = _ls_step(at, f_t, dp, lo_l[r], hi_l[r], up, amax_l[r])
+                    if up:
+                        hi[r] = (at, f_t, dp)
+                    else:
+                        lo[r] = (at, f_t, dp)
+                        lo_g[r] = gt[r]
+                    a_t[r] = a_new
+                    if give or ls_l[r] >= max_ls:
+                        if gv is None:
+                            gv = np.zeros(a_t.shape[0], dtype=bool)
+                        gv[r] = True
+                giveup = gv
             if giveup is None:
                 if not _any(acc):
                     continue
