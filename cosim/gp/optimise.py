@@ -313,7 +313,10 @@ class _CG:
     The state machine is flattened: every round evaluates the objective once for every running
     row at that row's current trial point, whatever phase it is in, so a batch costs as many
     rounds as its slowest row needs evaluations; all state lives in full ``(B, ...)`` arrays
-    updated under masks (no per-row Python).
+    updated under masks. The one per-row step is the bracket update and next trial step of the
+    rows whose trial was not accepted (a few per round), in Python floats (:func:`_ls_step`,
+    the same operations as the batch form): on batches of ~10 rows that is cheaper than some
+    fifty numpy calls on tiny arrays.
 
     Bounds: a variable on a bound whose gradient points outwards is frozen (projected gradient)
     and the step is capped where the first free variable reaches its bound.
