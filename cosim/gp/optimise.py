@@ -60,6 +60,7 @@ _STALLED = int(CGStatus.STALLED)
 _NOT_FINITE = int(CGStatus.NOT_FINITE)
 
 _BOUND_TOL = 1e-10  # a variable this close to a bound counts as on it
+_FEW_ROWS = 4  # new directions for at most this many rows are computed row by row
 _C1 = 1e-4  # sufficient-decrease (Armijo) constant of the line search
 _C2 = 0.1  # curvature constant of the strong Wolfe conditions (< 0.5 for CG)
 _NO_BRACKET = np.array([np.inf, np.nan, np.nan])  # (a, f, dphi) of a missing high end (read-only)
@@ -244,6 +245,21 @@ def _div(a: float, b: float) -> float:
     return a / b
 
 
+def _dot2(a: float, b: float) -> float:
+    """``np.array([[a, b]]) @ np.ones(2)`` of Python floats: ``a + b``, a zero as +0 (BLAS's)."""
+    return (a + b) + 0.0
+
+
+def _max_step2(
+    x0: float, x1: float, d0: float, d1: float, lo0: float, lo1: float, hi0: float, hi1: float
+) -> float:
+    """:func:`_max_step` of one two-variable row in Python floats (the same operations)."""
+    r0 = _div((hi0 if d0 > 0 else lo0) - x0, d0) if d0 != 0 else math.inf
+    r1 = _div((hi1 if d1 > 0 else lo1) - x1, d1) if d1 != 0 else math.inf
+    m = r0 if r0 < r1 or r0 != r0 else r1
+    return m if m > 0.0 or m != m else 0.0
+
+
 def _ls_step(
     at: float, ft: float, dpt: float, low: list[float], high: list[float], up: bool, amax: float
 ) -> tuple[float, bool]:
@@ -313,10 +329,11 @@ class _CG:
     The state machine is flattened: every round evaluates the objective once for every running
     row at that row's current trial point, whatever phase it is in, so a batch costs as many
     rounds as its slowest row needs evaluations; all state lives in full ``(B, ...)`` arrays
-    updated under masks. The one per-row step is the bracket update and next trial step of the
-    rows whose trial was not accepted (a few per round), in Python floats (:func:`_ls_step`,
-    the same operations as the batch form): on batches of ~10 rows that is cheaper than some
-    fifty numpy calls on tiny arrays.
+    updated under masks. Two steps run per row, in Python floats with the batch form's
+    operations one for one: the bracket update and next trial step of the rows whose trial was
+    not accepted (a few per round, :func:`_ls_step`), and, for two variables, the new direction
+    of at most ``_FEW_ROWS`` rows (:meth:`_direction_rows`); on batches of ~10 rows that is
+    cheaper than some fifty numpy calls on tiny arrays each.
 
     Bounds: a variable on a bound whose gradient points outwards is frozen (projected gradient)
     and the step is capped where the first free variable reaches its bound.
@@ -336,6 +353,13 @@ class _CG:
         self.lower, self.upper = lower, upper
         self.opts = opts
         self.ones_p = np.ones(x0.shape[1])
+        self.p2 = x0.shape[1] == 2  # few-row directions in Python floats (_direction_rows)
+        self.lower_l, self.upper_l = (
+            np.asarray(lower, float).tolist(),
+            np.asarray(upper, float).tolist(),
+        )
+        self.lo_tol_l = (lower + _BOUND_TOL).tolist()
+        self.hi_tol_l = (upper - _BOUND_TOL).tolist()
         self.lo_tol = lower + _BOUND_TOL  # a variable this close to a bound is on it
         self.hi_tol = upper - _BOUND_TOL
         bsize, p = x0.shape
@@ -366,6 +390,9 @@ class _CG:
 
     def _direction(self, mask: np.ndarray) -> None:
         """Convergence test, new search direction and first trial step for the ``mask`` rows."""
+        if self.p2 and np.count_nonzero(mask) <= _FEW_ROWS:
+            self._direction_rows(np.flatnonzero(mask).tolist())
+            return
         opts, lo, hi = self.opts, self.lower, self.upper
         x, g = self.x, self.g
         act = ((x <= self.lo_tol) & (g > 0)) | ((x >= self.hi_tol) & (g < 0))
@@ -416,6 +443,77 @@ class _CG:
         np.copyto(self.lo[:, 2], dp0, where=mask)
         np.copyto(self.hi, _NO_BRACKET, where=m1)
         self.ls_n[mask] = 0
+
+    def _direction_rows(self, rows: list[int]) -> None:
+        """:meth:`_direction` for a few rows of a two-variable batch, in Python floats.
+
+        The batch form's operations one for one (see :func:`_ls_step` for the float semantics;
+        a two-term ``(u * v) @ ones`` is ``u0 * v0 + u1 * v1`` with a zero made +0, as BLAS
+        returns it: :func:`_dot2`).
+        """
+        opts = self.opts
+        gtol, max_iter = opts.gtol, opts.max_iter
+        lo0, lo1 = self.lower_l
+        hi0, hi1 = self.upper_l
+        lt0, lt1 = self.lo_tol_l
+        ht0, ht1 = self.hi_tol_l
+        x_l, g_l, f_l = self.x.tolist(), self.g.tolist(), self.f.tolist()
+        pgp_l, dpv_l, actp_l = self.pg_prev.tolist(), self.d_prev.tolist(), self.act_prev.tolist()
+        fsd_l, it_l, bb_l = self.force_sd.tolist(), self.iters.tolist(), self.bb.tolist()
+        inf = math.inf
+        for r in rows:
+            x0, x1 = x_l[r]
+            g0, g1 = g_l[r]
+            act0 = (x0 <= lt0 and g0 > 0) or (x0 >= ht0 and g0 < 0)
+            act1 = (x1 <= lt1 and g1 > 0) or (x1 >= ht1 and g1 < 0)
+            pg0 = 0.0 if act0 else g0
+            pg1 = 0.0 if act1 else g1
+            u, v = abs(pg0), abs(pg1)
+            conv = (u if u > v or u != u else v) <= gtol
+            if conv or it_l[r] >= max_iter:
+                if conv:
+                    self.status[r] = _CONVERGED  # the others keep MAX_ITER
+                self.running[r] = False
+                continue
+            p0, p1 = pgp_l[r]
+            den = _dot2(p0 * p0, p1 * p1)
+            pg2 = _dot2(pg0 * pg0, pg1 * pg1)
+            num = pg2 - _dot2(pg0 * p0, pg1 * p1)
+            a_prev = actp_l[r]
+            rst = fsd_l[r] or act0 != a_prev[0] or act1 != a_prev[1] or not den > 0
+            if rst:
+                beta = 0.0
+            else:
+                beta = (num if num > 0.0 or num != num else 0.0) / den  # (den > 0)
+            dv0, dv1 = dpv_l[r]
+            d0 = beta * dv0 - pg0
+            d1 = beta * dv1 - pg1
+            dp0 = _dot2(d0 * pg0, d1 * pg1)
+            dd = _dot2(d0 * d0, d1 * d1)
+            amax = _max_step2(x0, x1, d0, d1, lo0, lo1, hi0, hi1)
+            if not (dp0 < 0 and dp0 * dp0 >= 1e-6 * pg2 * dd and amax > 1e-12):  # poor
+                d0, d1 = -pg0, -pg1
+                dp0, dd = -pg2, pg2
+                amax = _max_step2(x0, x1, d0, d1, lo0, lo1, hi0, hi1)
+                rst = True
+            u = _div(bb_l[r] * -dp0, dd)
+            v0, v1 = abs(d0), abs(d1)
+            v = _div(1.0, v0 if v0 > v1 or v0 != v0 else v1)
+            a0 = u if u < v or u != u else v
+            a0 = a0 if a0 < amax or a0 != a0 else amax
+            f = f_l[r]
+            self.d[r] = (d0, d1)
+            self.pg[r] = (pg0, pg1)
+            self.act[r] = (act0, act1)
+            self.dp0[r] = dp0
+            self.amax[r] = amax
+            self.acap[r] = amax * (1.0 - 1e-12)
+            self.sd[r] = rst
+            self.a_t[r] = a0
+            self.eps_f[r] = 1e-10 * (1.0 + abs(f))
+            self.lo[r] = (0.0, f, dp0)
+            self.hi[r] = (inf, math.nan, math.nan)
+            self.ls_n[r] = 0
 
     def run(self) -> None:
         opts, fun = self.opts, self.fun
