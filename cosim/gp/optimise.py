@@ -60,7 +60,7 @@ _STALLED = int(CGStatus.STALLED)
 _NOT_FINITE = int(CGStatus.NOT_FINITE)
 
 _BOUND_TOL = 1e-10  # a variable this close to a bound counts as on it
-_FEW_ROWS = 4  # new directions for at most this many rows are computed row by row
+_FEW_ROWS = 4  # accepted steps and new directions of at most this many rows: row by row
 _C1 = 1e-4  # sufficient-decrease (Armijo) constant of the line search
 _C2 = 0.1  # curvature constant of the strong Wolfe conditions (< 0.5 for CG)
 _NO_BRACKET = np.array([np.inf, np.nan, np.nan])  # (a, f, dphi) of a missing high end (read-only)
@@ -329,11 +329,12 @@ class _CG:
     The state machine is flattened: every round evaluates the objective once for every running
     row at that row's current trial point, whatever phase it is in, so a batch costs as many
     rounds as its slowest row needs evaluations; all state lives in full ``(B, ...)`` arrays
-    updated under masks. Two steps run per row, in Python floats with the batch form's
+    updated under masks. Some steps run per row, in Python floats with the batch form's
     operations one for one: the bracket update and next trial step of the rows whose trial was
-    not accepted (a few per round, :func:`_ls_step`), and, for two variables, the new direction
-    of at most ``_FEW_ROWS`` rows (:meth:`_direction_rows`); on batches of ~10 rows that is
-    cheaper than some fifty numpy calls on tiny arrays each.
+    not accepted (a few per round, :func:`_ls_step`), and, for two variables, the update after
+    accepted steps and the new direction of at most ``_FEW_ROWS`` rows (:meth:`_accept_rows`,
+    :meth:`_direction_rows`); on batches of ~10 rows that is cheaper than some dozens of numpy
+    calls on tiny arrays each.
 
     Bounds: a variable on a bound whose gradient points outwards is frozen (projected gradient)
     and the step is capped where the first free variable reaches its bound.
@@ -515,6 +516,57 @@ class _CG:
             self.hi[r] = (inf, math.nan, math.nan)
             self.ls_n[r] = 0
 
+    def _accept_rows(
+        self,
+        rows: list[int],
+        moved: np.ndarray,
+        x_new: np.ndarray,
+        f_new: np.ndarray,
+        g_new: np.ndarray,
+        acc: np.ndarray,
+    ) -> np.ndarray:
+        """The accepted steps of a few rows of a two-variable batch, in Python floats.
+
+        :meth:`run`'s batch form of the step's update (Barzilai-Borwein curvature, the ``ftol``
+        test, the CG memory) operation for operation; returns ``moved`` without the rows that
+        converged by the ``ftol`` test.
+        """
+        ftol = self.opts.ftol
+        x, f, g = self.x, self.f, self.g
+        xo_l, fo_l, go_l = x.tolist(), f.tolist(), g.tolist()
+        xn_l, fn_l, gn_l = x_new.tolist(), f_new.tolist(), g_new.tolist()
+        acc_l = acc.tolist()
+        flat = []
+        for r in rows:
+            xo0, xo1 = xo_l[r]
+            xn0, xn1 = xn_l[r]
+            go0, go1 = go_l[r]
+            gn0, gn1 = gn_l[r]
+            s0, s1 = xn0 - xo0, xn1 - xo1
+            sy = _dot2(s0 * (gn0 - go0), s1 * (gn1 - go1))
+            if sy > 0:
+                bb = _dot2(s0 * s0, s1 * s1) / sy
+                bb = bb if bb > 1e-6 or bb != bb else 1e-6
+                self.bb[r] = bb if bb < 1e3 or bb != bb else 1e3
+            fn = fn_l[r]
+            u = abs(fn)
+            if fo_l[r] - fn <= ftol * (1.0 if 1.0 > u else u):
+                flat.append(r)
+            x[r] = (xn0, xn1)
+            f[r] = fn
+            g[r] = (gn0, gn1)
+            self.iters[r] += 1
+            self.d_prev[r] = self.d[r]
+            self.pg_prev[r] = self.pg[r]
+            self.act_prev[r] = self.act[r]
+            self.force_sd[r] = not acc_l[r]  # not a Wolfe step: restart
+        if flat:
+            self.status[flat] = _CONVERGED
+            self.running[flat] = False
+            moved = moved.copy()
+            moved[flat] = False
+        return moved
+
     def run(self) -> None:
         opts, fun = self.opts, self.fun
         lo_b, hi_b = self.lower, self.upper
@@ -575,7 +627,12 @@ class _CG:
                 x_new = np.where(acc[:, None], xt, x_lo)
                 f_new = np.where(acc, ft, f1)
                 g_new = np.where(acc[:, None], gt, self.lo_g)
-            if _any(moved):
+            n_moved = _any(moved)
+            if n_moved and self.p2 and n_moved <= _FEW_ROWS:
+                moved = self._accept_rows(np.flatnonzero(moved).tolist(), moved, x_new, f_new,
+                                          g_new, acc)  # fmt: skip
+                newdir = moved if newdir is None else newdir | moved
+            elif n_moved:
                 m1 = moved[:, None]
                 s_x = x_new - x
                 sy = (s_x * (g_new - self.g)) @ self.ones_p
