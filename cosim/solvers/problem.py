@@ -77,7 +77,9 @@ class NodeProblem:
 
     def objective(self, z: np.ndarray) -> float:
         """``0.5 z'Pz + c'z``."""
-        return float(0.5 * z @ (self.P @ z) + self.c @ z)
+        # ndarray.dot: the BLAS calls of ``0.5 * z @ (P @ z) + c @ z`` (gemv, ddot; same bits)
+        # without matmul's dispatch cost
+        return float((0.5 * z).dot(self.P.dot(z)) + self.c.dot(z))
 
 
 @dataclass(slots=True)
