@@ -264,6 +264,10 @@ class DAQPNodes:
         self._m = m
         self._Acat = np.empty((m + p, n))
         self._eps = eps
+        # views of the variable-bound and row-bound parts (written in place)
+        self._bu_x, self._bl_x = self._bu[:n], self._bl[:n]
+        self._bu_g, self._bl_g = self._bu[n:n + m], self._bl[n:n + m]
+        self._bu_e, self._bl_e = self._bu[n + m:], self._bl[n + m:]
 
     @staticmethod
     def available() -> bool:
@@ -276,18 +280,18 @@ class DAQPNodes:
 
     def _refresh(self) -> None:
         p = self.prob
-        n, m = self._n, self._m
+        m = self._m
         self._Acat[:m] = p.G
         if p.A is not None:
             self._Acat[m:] = p.A
-            self._bu[n + m:] = p.b
-            self._bl[n + m:] = p.b
-        self._bu[n:n + m] = np.minimum(p.hu, 1e30)
-        self._bl[n:n + m] = np.maximum(p.hl, -1e30)
-        H = p.P.T if np.isfortran(p.P) else p.P  # symmetric: the transpose is C-ordered
+            self._bu_e[:] = p.b
+            self._bl_e[:] = p.b
+        np.minimum(p.hu, 1e30, out=self._bu_g)
+        np.maximum(p.hl, -1e30, out=self._bl_g)
+        H = p.P.T if p.P.flags.fnc else p.P  # symmetric: the transpose is C-ordered
         f = p.c
-        self._bu[:n] = np.minimum(p.ub, 1e30)
-        self._bl[:n] = np.maximum(p.lb, -1e30)
+        np.minimum(p.ub, 1e30, out=self._bu_x)
+        np.maximum(p.lb, -1e30, out=self._bl_x)
         if not self._setup:
             self.model.setup(H, f, self._Acat, self._bu, self._bl, self._sense)
             self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
@@ -300,16 +304,15 @@ class DAQPNodes:
         """See :meth:`NodeSolver.solve` (an active-set solution is exact: ``dual_obj`` is inf)."""
         if self.stale:
             self._refresh()
-        n = self._n
-        np.minimum(ub, 1e30, out=self._bu[:n])
-        np.maximum(lb, -1e30, out=self._bl[:n])
+        np.minimum(ub, 1e30, out=self._bu_x)
+        np.maximum(lb, -1e30, out=self._bl_x)
         # the constraint types given again at every solve: without them DAQP warm-starts from
         # the previous solve's active set (of another node or tick), which left it on wrong node
         # solutions (5,000-node ticks that a fresh model solves at the root)
         self.model.update(bupper=self._bu, blower=self._bl, sense=self._sense)
         x, _, flag, _ = self.model.solve()
         if flag >= 1:
-            return OK, np.array(x, copy=True), _INF
+            return OK, x.copy(), _INF
         if flag == -1:
             return INFEASIBLE, None, _INF
         return FAILED, None, _INF
