@@ -118,6 +118,7 @@ class BranchAndBound:
         ev = problem.events
         self._grid = np.asarray(ev.grid, dtype=float) if ev is not None else None
         self._phi = ev.phi() if ev is not None else None
+        self._work = np.empty(problem.G.shape, order="F")  # split_rows' scratch
 
     @property
     def structures(self) -> int:
@@ -132,7 +133,7 @@ class BranchAndBound:
         if box is None:
             return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
         lb, ub = box
-        split = split_rows(p, lb, ub, self.feas_tol)
+        split = split_rows(p, lb, ub, self.feas_tol, self._work)
         if split is None:
             return BnBResult("infeasible", None, _INF, 0, 0, time.perf_counter() - t0)
         entry = self._cache.get(split.key)

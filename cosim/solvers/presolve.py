@@ -37,7 +37,8 @@ def snap_to_grid(grid: np.ndarray, lb: np.ndarray, ub: np.ndarray, idx: np.ndarr
     g = grid
     k_lo = g.searchsorted(lb[idx] - 1e-9, side="left")
     k_hi = g.searchsorted(ub[idx] + 1e-9, side="right") - 1
-    if k_lo.max() >= g.size or k_hi.min() < 0 or (k_lo > k_hi).any():
+    # k_lo is in [0, M], k_hi in [-1, M - 1]: k_lo == M or k_hi == -1 imply k_lo > k_hi
+    if np.count_nonzero(k_lo > k_hi):
         return False
     lb[idx] = g[k_lo]
     ub[idx] = g[k_hi]
@@ -104,7 +105,7 @@ class RowSplit:
         Values of the fixed variables.
     off : ndarray
         Every inequality row's activity of the fixed variables.
-    nnz : ndarray of int
+    nnz : ndarray of int8
         Row classes: 0 dropped, 1 a bound of its single free variable, 2 kept.
     eoff : ndarray or None
         Every equality row's activity of the fixed variables.
@@ -123,7 +124,8 @@ class RowSplit:
     ecls: bytes
 
 
-def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> RowSplit | None:
+def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float,
+               work: np.ndarray | None = None) -> RowSplit | None:
     """Substitute the fixed variables, classify the rows, check the constant ones.
 
     Parameters
@@ -134,6 +136,8 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
         The normalised bounds (:func:`root_box`).
     tol : float
         Feasibility tolerance of a constant row (scaled by ``1 + |row bound|``).
+    work : ndarray, optional
+        A float scratch array of ``p.G``'s shape (allocated when not given).
 
     Returns
     -------
@@ -147,20 +151,24 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
     xf = lb[fix]
     # rows: constant (checked, dropped), single-variable (bounds) or kept
     G = p.G
-    Gfix = G[:, fix]
-    off = Gfix @ xf
-    nnz = (G != 0.0)[:, free].sum(axis=1)
+    off = G[:, fix].dot(xf)  # the gemv of ``G[:, fix] @ xf`` (same bits)
+    # nonzeros per row among the free columns: the 0/1 pattern times the 0/1 free mask (exact)
+    if work is None:
+        work = np.empty(G.shape, order="F")
+    np.not_equal(G, 0.0, out=work)
+    nnz = work.dot(notfixed.astype(float))
     active = np.isfinite(p.hl) | np.isfinite(p.hu)
-    nnz[~active] = 0
-    const_rows = active & (nnz == 0)
-    if const_rows.any():
+    np.multiply(nnz, active, out=nnz)  # rows without a finite bound: dropped
+    const_rows = active & (nnz == 0.0)
+    if np.count_nonzero(const_rows):
         o = off[const_rows]
         hu_c, hl_c = p.hu[const_rows], p.hl[const_rows]
         with np.errstate(invalid="ignore"):
             bad = (o > hu_c + tol * (1 + np.abs(hu_c))) | (o < hl_c - tol * (1 + np.abs(hl_c)))
-        if bad.any():
+        if np.count_nonzero(bad):
             return None
-    np.minimum(nnz, 2, out=nnz)
+    np.minimum(nnz, 2.0, out=nnz)
+    cls = nnz.astype(np.int8)
     ecls = b""
     eoff = None
     if p.A is not None and p.A.shape[0]:
@@ -170,8 +178,8 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
         if np.any(np.abs(eoff[ec] - p.b[ec]) > tol * (1 + np.abs(p.b[ec]))):
             return None
         ecls = ec.tobytes()
-    key = fixed.tobytes() + nnz.astype(np.int8).tobytes() + ecls
-    return RowSplit(key, fixed, free, fix, xf, off, nnz, eoff, ecls)
+    key = fixed.tobytes() + cls.tobytes() + ecls
+    return RowSplit(key, fixed, free, fix, xf, off, cls, eoff, ecls)
 
 
 class Reduction:
@@ -195,7 +203,8 @@ class Reduction:
 
     __slots__ = ("free", "fix", "rows", "brows", "bvar", "erows", "prob", "p_idx", "pf_idx",
                  "g_idx", "bcoef_idx", "rint", "rev_e", "border", "buniq", "bstart", "p_out",
-                 "g_out", "bint_tol", "bint_any")
+                 "g_out", "bint_tol", "bint_any", "brows_s", "bcoef_s", "bint_tol_s", "pf_flat",
+                 "pf_mat")
 
     def __init__(self, full: NodeProblem, split: RowSplit, feas_tol: float):
         free, fix, nnz, ecls = split.free, split.fix, split.nnz, split.ecls
@@ -225,6 +234,13 @@ class Reduction:
         self.border = np.argsort(bvar, kind="stable")
         sb = bvar[self.border]
         self.buniq, self.bstart = np.unique(sb, return_index=True)
+        # the bound rows' data in that grouped order (gathered so per tick)
+        self.brows_s = brows[self.border]
+        self.bcoef_s = self.bcoef_idx[self.border]
+        self.bint_tol_s = self.bint_tol[self.border]
+        # the fixed columns of P (free rows), a Fortran-order matrix over a flat buffer
+        self.pf_flat = np.empty(nf * fix.size)
+        self.pf_mat = self.pf_flat.reshape(nf, fix.size, order="F")
         pos = -np.ones(n, dtype=np.int64)
         pos[free] = np.arange(nf)
         integer = pos[np.asarray(full.integer, dtype=np.int64)]
@@ -286,7 +302,8 @@ class Reduction:
         Pf.take(self.p_idx, out=self.p_out)
         p.c.take(free, out=rp.c)
         if fix.size:
-            rp.c += Pf.take(self.pf_idx).reshape(free.size, fix.size, order="F") @ xf
+            Pf.take(self.pf_idx, out=self.pf_flat)
+            rp.c += self.pf_mat.dot(xf)
         Gf = p.G.ravel(order="F")
         Gf.take(self.g_idx, out=self.g_out)
         offr = off[rows]
@@ -298,23 +315,29 @@ class Reduction:
         rlb = lb[free]
         rub = ub[free]
         if brows.size:
-            coef = Gf.take(self.bcoef_idx)
-            offb = off[brows]
-            hl_b, hu_b = p.hl[brows], p.hu[brows]
+            # in the grouped order of the bound rows (border)
+            bs = self.brows_s
+            coef = Gf.take(self.bcoef_s)
+            offb = off.take(bs)
+            hl_b, hu_b = p.hl.take(bs), p.hu.take(bs)
             with np.errstate(invalid="ignore"):
                 if self.bint_any:
-                    hl_b = hl_b - self.bint_tol * (1.0 + np.abs(hl_b))
-                    hu_b = hu_b + self.bint_tol * (1.0 + np.abs(hu_b))
+                    bt = self.bint_tol_s
+                    hl_b = hl_b - bt * (1.0 + np.abs(hl_b))
+                    hu_b = hu_b + bt * (1.0 + np.abs(hu_b))
                 lo = (hl_b - offb) / coef
                 hi = (hu_b - offb) / coef
             neg = coef < 0.0
-            lo2 = np.where(neg, hi, lo)
-            hi2 = np.where(neg, lo, hi)
+            if np.count_nonzero(neg):
+                lo2 = np.where(neg, hi, lo)
+                hi2 = np.where(neg, lo, hi)
+            else:
+                lo2, hi2 = lo, hi
             lo2[np.isnan(lo2)] = -_INF
             hi2[np.isnan(hi2)] = _INF
             u = self.buniq
-            rlb[u] = np.maximum(rlb[u], np.maximum.reduceat(lo2[self.border], self.bstart))
-            rub[u] = np.minimum(rub[u], np.minimum.reduceat(hi2[self.border], self.bstart))
+            rlb[u] = np.maximum(rlb[u], np.maximum.reduceat(lo2, self.bstart))
+            rub[u] = np.minimum(rub[u], np.minimum.reduceat(hi2, self.bstart))
             rint = self.rint
             if rint.size:
                 rlb[rint] = np.ceil(rlb[rint] - 1e-9)
@@ -322,7 +345,7 @@ class Reduction:
             if self.rev_e is not None:
                 if not snap_to_grid(grid, rlb, rub, self.rev_e):
                     return None
-            if (rlb > rub + tol * (1 + np.abs(rub))).any():
+            if np.count_nonzero(rlb > rub + tol * (1 + np.abs(rub))):
                 return None
             np.minimum(rlb, rub, out=rlb)
         rp.lb[:] = rlb
