@@ -76,10 +76,15 @@ class Search:
             spacing = self._spacing = float(np.min(np.diff(self._grid)))
             self._gi = np.arange(ev.e_index.size)
             self._mid = 0.5 * (self._grid[1:] + self._grid[:-1])
+            # phi[gi, j] as one flat gather: phi_flat[gi_off + j]
+            self._phi_flat = np.ascontiguousarray(self._phi).ravel()
+            self._gi_off = self._gi * self._grid.size
         self._free_bin = np.empty(0, dtype=np.int64)
         self._tick_ready = False
-        self._viol_rows: np.ndarray | None = None
-        self._int_nz: np.ndarray | None = None  # G[:, integer] != 0, built on first use
+        # what the last rounded point violates, kept unevaluated (see _violated_rows)
+        self._viol_src: tuple[np.ndarray, bool] | None = None
+        self._gc: dict[bytes, np.ndarray] = {}  # G[:, candidates] per candidate set, per tick
+        self._int_nz: np.ndarray | None = None  # G[:, integer] != 0 (0/1 floats), on first use
         # columns whose bounds propagation may tighten: integers and event deviations
         J = np.r_[self._int, ev.e_index if ev is not None else np.empty(0, np.int64)]
         self._propagation = BoundPropagation(prob, J, self._int.size, self._grid, spacing)
@@ -100,10 +105,12 @@ class Search:
             nocost = (p.c[ints] == 0.0) & ~(p.P[:, ints] != 0.0).any(axis=0)
             self._free_bin = ints[binary & nocost]
         self._int_nz = None
+        self._gc = {}
         tol = self.feas_tol
         with np.errstate(invalid="ignore"):
             self._hu_tol = p.hu + tol * (1.0 + np.abs(p.hu))
             self._hl_tol = p.hl - tol * (1.0 + np.abs(p.hl))
+        self._hu_col, self._hl_col = self._hu_tol[:, None], self._hl_tol[:, None]
         self._tick_ready = True
 
     # -- rounding and branching ------------------------------------------------------------
@@ -113,40 +120,52 @@ class Search:
         """The rounded (and repaired) relaxation solution if it satisfies every constraint
         (``snap_events=False``: integers only, the event deviations as they are)."""
         p = self.problem
-        self._viol_rows = None
+        self._viol_src = None
         zr = z.copy()
-        if self._int.size:
-            zr[self._int] = z[self._int].round()
+        ints = self._int
+        if ints.size:
+            zr[ints] = z[ints].round()
         ev = self._ev
         if ev is not None and snap_events:
             j = self._mid.searchsorted(z[ev.e_index])  # the nearest grid point
             zr[ev.e_index] = self._grid[j]
-            zr[ev.t_index] = self._phi[self._gi, j]
+            zr[ev.t_index] = self._phi_flat.take(self._gi_off + j)
         tol = self.feas_tol
         # integers and events are rounded onto bounds that are integral / on the grid; the QP's
         # continuous values are within their bounds up to its tolerance: project them
         np.minimum(np.maximum(zr, lb, out=zr), ub, out=zr)
-        gz = p.G @ zr
+        gz = p.G.dot(zr)  # the gemv of ``G @ zr``
         viol = np.maximum(gz - self._hu_tol, self._hl_tol - gz)
-        if viol.max(initial=0.0) > 0.0:
-            total = float(np.maximum(viol, 0.0).sum())
+        # the total violation is positive exactly when some row is violated (and NaN, as the
+        # largest violation is, when a violation is NaN)
+        total = float(np.add.reduce(np.maximum(viol, 0.0)))
+        if total > 0.0:
             # greedy repair by flipping cost-free binaries (their value is free for a given
             # rest of the point: the modes are read off the trajectory)
             cand = self._free_bin
             cand = cand[lb[cand] < ub[cand]] if cand.size else cand
             if cand.size == 0:
-                self._viol_rows = viol > 0.0
+                self._viol_src = (viol, False)
                 return None
-            Gc = p.G[:, cand]
-            hu_t, hl_t = self._hu_tol[:, None], self._hl_tol[:, None]
+            ckey = cand.tobytes()
+            Gc = self._gc.get(ckey)
+            if Gc is None:
+                Gc = self._gc[ckey] = p.G[:, cand]
+            hu_t, hl_t = self._hu_col, self._hl_col
             with np.errstate(invalid="ignore"):
                 for _ in range(2 * cand.size):
                     d = 1.0 - 2.0 * zr[cand]
                     gn = gz[:, None] + Gc * d[None, :]
-                    vn = (np.maximum(gn - hu_t, 0.0) + np.maximum(hl_t - gn, 0.0)).sum(axis=0)
+                    # (max(gn - hu, 0) + max(hl - gn, 0)).sum(axis=0), in place
+                    va = gn - hu_t
+                    np.maximum(va, 0.0, out=va)
+                    vb = hl_t - gn
+                    np.maximum(vb, 0.0, out=vb)
+                    va += vb
+                    vn = np.add.reduce(va, axis=0)
                     k = int(vn.argmin())
                     if vn[k] >= total:
-                        self._viol_rows = (gz > self._hu_tol) | (gz < self._hl_tol)
+                        self._viol_src = (gz, True)
                         return None
                     zr[cand[k]] += d[k]
                     gz = gn[:, k].copy()
@@ -154,12 +173,23 @@ class Search:
                     if total == 0.0:
                         break
             if total > 0.0:
-                self._viol_rows = (gz > self._hu_tol) | (gz < self._hl_tol)
+                self._viol_src = (gz, True)
                 return None
         if p.A is not None and p.A.shape[0]:
-            if np.any(np.abs(p.A @ zr - p.b) > tol * (1.0 + np.abs(p.b))):
+            if np.count_nonzero(np.abs(p.A @ zr - p.b) > tol * (1.0 + np.abs(p.b))):
                 return None
         return zr
+
+    def _violated_rows(self) -> np.ndarray | None:
+        """The rows the last rounded (repaired) point violates, or None (it satisfied them, or
+        had nothing to repair with)."""
+        src = self._viol_src
+        if src is None:
+            return None
+        a, activity = src
+        if activity:
+            return (a > self._hu_tol) | (a < self._hl_tol)
+        return a > 0.0
 
     def _select_event(self, z: np.ndarray, lb: np.ndarray,
                       ub: np.ndarray) -> tuple[int, float, float]:
@@ -191,14 +221,15 @@ class Search:
             frac = np.abs(zi - zi.round())
             frac[~free] = 0.0
             idx = (frac > self.int_tol).nonzero()[0]
-            vr = self._viol_rows
-            if idx.size > 1 and vr is not None and vr.any():
+            vr = self._violated_rows() if idx.size > 1 else None
+            if vr is not None and np.count_nonzero(vr):
                 # prefer the fractional integers that enter a row the rounded (repaired)
                 # relaxation violates: the others can be read off the rest of the point
                 if self._int_nz is None:
-                    self._int_nz = self.problem.G[:, self._int] != 0.0
-                inv = self._int_nz[vr][:, idx].any(axis=0)
-                if inv.any():
+                    self._int_nz = (self.problem.G[:, self._int] != 0.0).astype(float)
+                # how many violated rows each enters (exact 0/1 counts)
+                inv = vr.astype(float).dot(self._int_nz)[idx] > 0.0
+                if np.count_nonzero(inv):
                     idx = idx[inv]
             if idx.size:
                 j = int(idx[0]) if self.branching == "first" else int(idx[np.argmax(frac[idx])])
@@ -223,7 +254,7 @@ class Search:
         if st == OK:
             if ev is not None:
                 j = np.searchsorted(self._mid, z[ev.e_index])
-                z[ev.t_index] = self._phi[self._gi, j]
+                z[ev.t_index] = self._phi_flat.take(self._gi_off + j)
             obj = self.problem.objective(z)
             return BnBResult("optimal", z, obj, 1, n_qp, 0.0, bound=obj,
                              info={"failures": 0, "propagated": 0})
@@ -236,8 +267,8 @@ class Search:
         ``node_limit`` nodes; ``time_s`` of the result is left at 0."""
         p = self.problem
         ints, ev = self._int, self._ev
-        if not (ints.size and (lb0[ints] < ub0[ints]).any()) and not (
-                ev is not None and (lb0[ev.e_index] < ub0[ev.e_index]).any()):
+        if not (ints.size and np.count_nonzero(lb0[ints] < ub0[ints])) and not (
+                ev is not None and np.count_nonzero(lb0[ev.e_index] < ub0[ev.e_index])):
             return self._single_qp(lb0, ub0)
         node = self._nodes.solve
         if not self._tick_ready:
