@@ -163,10 +163,14 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float,
     if np.count_nonzero(const_rows):
         o = off[const_rows]
         hu_c, hl_c = p.hu[const_rows], p.hl[const_rows]
-        with np.errstate(invalid="ignore"):
-            bad = (o > hu_c + tol * (1 + np.abs(hu_c))) | (o < hl_c - tol * (1 + np.abs(hl_c)))
-        if np.count_nonzero(bad):
-            return None
+        # within [hl, hu] implies within the widened bounds (tol >= 0): the widened test only
+        # otherwise
+        if tol < 0.0 or np.count_nonzero(o > hu_c) or np.count_nonzero(o < hl_c):
+            with np.errstate(invalid="ignore"):
+                bad = ((o > hu_c + tol * (1 + np.abs(hu_c)))
+                       | (o < hl_c - tol * (1 + np.abs(hl_c))))
+            if np.count_nonzero(bad):
+                return None
     np.minimum(nnz, 2.0, out=nnz)
     cls = nnz.astype(np.int8)
     ecls = b""
@@ -345,7 +349,10 @@ class Reduction:
             if self.rev_e is not None:
                 if not snap_to_grid(grid, rlb, rub, self.rev_e):
                     return None
-            if np.count_nonzero(rlb > rub + tol * (1 + np.abs(rub))):
+            # rlb <= rub implies rlb <= the widened rub (tol >= 0): the widened test only
+            # otherwise
+            if (tol < 0.0 or np.count_nonzero(rlb > rub)) and np.count_nonzero(
+                    rlb > rub + tol * (1 + np.abs(rub))):
                 return None
             np.minimum(rlb, rub, out=rlb)
         rp.lb[:] = rlb
