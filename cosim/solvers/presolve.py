@@ -155,7 +155,7 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float,
     # nonzeros per row among the free columns: the 0/1 pattern times the 0/1 free mask (exact)
     if work is None:
         work = np.empty(G.shape, order="F")
-    np.not_equal(G, 0.0, out=work)
+    work[...] = G != 0.0  # (a cast copy is cheaper than a float-output comparison)
     nnz = work.dot(notfixed.astype(float))
     active = np.isfinite(p.hl) | np.isfinite(p.hu)
     np.multiply(nnz, active, out=nnz)  # rows without a finite bound: dropped
