@@ -165,11 +165,7 @@ class Predictor:
     # -- belief kinds ----------------------------------------------------------------------
 
     def _euler_positions(self, x0: float, v: np.ndarray) -> np.ndarray:
-        x = np.empty(self.n + 1)
-        x[0] = x0
-        np.cumsum(v[:-1] * self.step_s, out=x[1:])
-        x[1:] += x0
-        return x
+        return np.array(_euler_list(x0, v.tolist(), self.step_s, self.n))
 
     def _hold(self, pkt: Beacon, age_us: int) -> Belief:
         # constant-acceleration dead reckoning of the last packet over its age (speed clamped
@@ -189,51 +185,54 @@ class Predictor:
                        np.full(self.n + 1, float(a)), pkt.u_mps2)
 
     def _plan(self, pkt: Beacon, age_us: int) -> Belief:
+        # Python floats for the length-(N + 1) work (the same operations, in the same order,
+        # as the elementwise numpy form: the shifted steps j = shift / step + k, the GP
+        # extension at j t_s, the forward differences and the Euler positions)
+        n, ts = self.n, self.step_s
         full_v = np.asarray(pkt.plan_v_mps)
         last = len(full_v) - 1
         shift_us = age_us + pkt.t_gen_us - pkt.plan_t_us
-        j = shift_us / self.step_us + self._k
+        j0 = shift_us / self.step_us
         if shift_us % self.step_us == 0 and 0 <= shift_us <= last * self.step_us:
             # the plan shifted by whole steps: np.interp at its grid points returns its values
             # (bitwise), so take them directly; NaN beyond the plan, as interp(right=nan)
             s = shift_us // self.step_us
-            m = min(self.n + 1, last + 1 - s)
-            v = np.full(self.n + 1, np.nan)
-            a = np.full(self.n + 1, np.nan)
-            v[:m] = full_v[s:s + m]
-            a[:m] = np.asarray(pkt.plan_a_mps2)[s:s + m]
+            m = min(n + 1, last + 1 - s)
+            tail = [math.nan] * (n + 1 - m)
+            v = full_v[s:s + m].tolist() + tail
+            a = np.asarray(pkt.plan_a_mps2)[s:s + m].tolist() + tail
             x0 = float(pkt.plan_x_m[s])
-            missing = np.isnan(v)
-            if not missing.any():
-                missing = None
         else:
+            j = j0 + self._k
             grid = np.arange(len(full_v), dtype=float)
-            v = np.interp(j, grid, full_v, right=np.nan)
-            a = np.interp(j, grid, pkt.plan_a_mps2, right=np.nan)
-            missing = np.isnan(v)
-            if not missing.any():
-                missing = None
+            v = np.interp(j, grid, full_v, right=np.nan).tolist()
+            a = np.interp(j, grid, pkt.plan_a_mps2, right=np.nan).tolist()
             # position now: on the sender's own (Euler, piecewise-linear) predicted path
             if j[0] <= last:
                 x0 = float(np.interp(j[0], grid, pkt.plan_x_m))
             else:
                 x0 = pkt.plan_x_m[-1] + (j[0] - last) * self.step_s * full_v[-1]
-        if missing is not None:
+        missing = [k for k, vk in enumerate(v) if vk != vk]  # NaN
+        if missing:
             if _has_gp(pkt):
-                ext = self._gp_mean(pkt, j[missing] * self.step_s)
-                v[missing] = np.maximum(ext, 0.0) if self.clip else ext
+                ext = self._gp_mean(pkt, np.array([(j0 + k) * ts for k in missing]))
+                ext = (np.maximum(ext, 0.0) if self.clip else ext).tolist()
             else:
-                v[missing] = full_v[-1]
-            a[missing] = _forward_difference(v, self.step_s)[missing]
-        x = self._euler_positions(x0, v)
-        return _belief(pkt.sender, "plan", age_us / US_PER_S, x, v, np.zeros(self.n + 1), a,
-                       pkt.u_mps2)
+                ext = [full_v[-1]] * len(missing)
+            for k, e in zip(missing, ext, strict=True):
+                v[k] = e
+            d = _difference_list(v, ts)
+            for k in missing:
+                a[k] = d[k]
+        x = np.array(_euler_list(x0, v, ts, n))
+        return _belief(pkt.sender, "plan", age_us / US_PER_S, x, np.array(v),
+                       np.zeros(n + 1), np.array(a), pkt.u_mps2)
 
     def _gp(self, pkt: Beacon, age_us: int) -> Belief:
         model = self.gp_model(pkt)
         q = (age_us + pkt.t_gen_us - pkt.plan_t_us) / US_PER_S + self._k * self.step_s
         mean, std, x0 = model.speed_and_start(q, pkt.plan_x_m[0])
-        if self.clip and mean.min() < 0.0:
+        if self.clip and _min_reduce(mean) < 0.0:
             if mean[0] < 0.0:
                 # stopped before now: the position integrates the clipped mean speed from
                 # the GP's time origin (numerically, on a fine grid)
@@ -242,8 +241,9 @@ class Predictor:
                 x0 = float(pkt.plan_x_m[0]) + float(np.sum(0.5 * (vt[1:] + vt[:-1])
                                                            * np.diff(t)))
             mean = np.maximum(mean, 0.0)
-        x = self._euler_positions(x0, mean)
-        a = _forward_difference(mean, self.step_s)
+        ml = mean.tolist()
+        x = np.array(_euler_list(x0, ml, self.step_s, self.n))
+        a = np.array(_difference_list(ml, self.step_s))
         return _belief(pkt.sender, "gp", age_us / US_PER_S, x, mean, std, a, pkt.u_mps2)
 
     def _gp_mean(self, pkt: Beacon, times_s: np.ndarray) -> np.ndarray:
@@ -255,6 +255,9 @@ class Predictor:
         for s, q in self._models:
             newest[s] = max(newest.get(s, q), q)
         self._models = {k: m for k, m in self._models.items() if k[1] >= newest[k[0]] - 50}
+
+
+_min_reduce = np.minimum.reduce  # ndarray.min without its Python wrapper
 
 
 def _has_gp(pkt: Beacon) -> bool:
@@ -273,7 +276,31 @@ def _belief(sender: int, source: str, age_s: float, x: np.ndarray, v: np.ndarray
 
 def _forward_difference(v: np.ndarray, step_s: float) -> np.ndarray:
     """Accelerations (v[k+1] - v[k]) / step, the last one repeated."""
-    a = np.empty_like(v)
-    a[:-1] = np.diff(v) / step_s
-    a[-1] = a[-2] if len(v) > 1 else 0.0
+    if v.dtype != np.float64:
+        a = np.empty_like(v)
+        a[:-1] = np.diff(v) / step_s
+        a[-1] = a[-2] if len(v) > 1 else 0.0
+        return a
+    return np.array(_difference_list(v.tolist(), step_s))
+
+
+def _euler_list(x0: float, v: list[float], step_s: float, n: int) -> list[float]:
+    """The forward-Euler positions x[0] = x0, x[k+1] = x0 + t_s (v[0] + ... + v[k]),
+    k < n, on Python floats: the running sum is the sequential one of ``np.cumsum`` (an
+    accumulation adds in index order) of the same products, then ``x0`` is added, as in
+    ``x[1:] = cumsum(v[:-1] * t_s) + x0`` (bit for bit)."""
+    x = [x0] * (n + 1)
+    if n:
+        acc = v[0] * step_s
+        x[1] = acc + x0
+        for k in range(1, n):
+            acc = acc + v[k] * step_s
+            x[k + 1] = acc + x0
+    return x
+
+
+def _difference_list(v: list[float], step_s: float) -> list[float]:
+    """:func:`_forward_difference` on Python floats (the same subtractions and divisions)."""
+    a = [(v[k + 1] - v[k]) / step_s for k in range(len(v) - 1)]
+    a.append(a[-1] if a else 0.0)
     return a
