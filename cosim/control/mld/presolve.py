@@ -232,6 +232,8 @@ def presolve_sweep(m: IntervalModel, v0: float, a0: float, u_prev: float, dv0: i
     """
     N, ts, tf, c1, amin, amax, umin, umax = m
     tie = MODE_MARGIN
+    # ts u_max and ts u_min are the same products at every step (computed once)
+    tsumax, tsumin = ts * umax, ts * umin
     xl = xh = 0.0
     vl = vh = float(v0)
     al = ah = float(a0)
@@ -243,7 +245,8 @@ def presolve_sweep(m: IntervalModel, v0: float, a0: float, u_prev: float, dv0: i
     uh = [umax] * N
     ghi: list[float] | None = None
     glo: list[float] | None = None
-    if xp is not None:
+    has_xp = xp is not None
+    if has_xp:
         xp_mean, xp_spread = xp
         ghi = [0.0] * (N - 1)
         glo = [0.0] * (N - 1)
@@ -253,44 +256,50 @@ def presolve_sweep(m: IntervalModel, v0: float, a0: float, u_prev: float, dv0: i
         # k (comfort_input_bounds inlined)
         if k == 0:
             guard = dv0 == 1
-            no_eb = de0 == 0 if xp is not None else True
+            no_eb = de0 == 0 if has_xp else True
         else:
             guard = vl > v_one
-            if xp is not None:
-                ghi[k - 1] = xp_mean[k - 1] + xp_spread[k - 1] - (xl + cm * vl)
-                g = xp_mean[k - 1] - xp_spread[k - 1] - (xh + cm * vh)
-                glo[k - 1] = g
+            if has_xp:
+                km = k - 1
+                ghi[km] = xp_mean[km] + xp_spread[km] - (xl + cm * vl)
+                g = xp_mean[km] - xp_spread[km] - (xh + cm * vh)
+                glo[km] = g
                 no_eb = g > tie
             else:
                 no_eb = True
         if presolve:
             if guard or no_eb:
-                ph = ph + ts * umax
+                ph = ph + tsumax
                 if ph > umax:
                     ph = umax
                 uh[k] = ph
             else:
                 ph = umax
             if no_eb:
-                pl = pl + ts * umin
+                pl = pl + tsumin
                 if pl < umin:
                     pl = umin
                 ul[k] = pl
+                ulk = pl
             else:
                 pl = umin
+                ulk = umin
+            uhk = uh[k]
+        else:
+            ulk, uhk = umin, umax
         # interval_step (monotone case) inlined
         xl += ts * vl
         xh += ts * vh
         vl += ts * al
         vh += ts * ah
-        al2, ah2 = c1 * al + tf * ul[k], c1 * ah + tf * uh[k]
+        al2, ah2 = c1 * al + tf * ulk, c1 * ah + tf * uhk
         al = amin if al2 < amin else (amax if al2 > amax else al2)
         ah = amin if ah2 < amin else (amax if ah2 > amax else ah2)
-        k1 = k + 1
-        xlo[k1] = xl
-        xhi[k1] = xh
-        vlo[k1] = vl
-        vhi[k1] = vh
+        k += 1
+        xlo[k] = xl
+        xhi[k] = xh
+        vlo[k] = vl
+        vhi[k] = vh
     return ul, uh, xlo, xhi, vlo, vhi, ghi, glo
 
 
