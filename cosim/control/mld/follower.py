@@ -32,6 +32,19 @@ from .safety import ChanceBound, derived_slack_linear_weight, safe_stop_cap, sto
 __all__ = ["FollowerMLD"]
 
 _INF = math.inf
+_any = np.logical_or.reduce  # ndarray.any without its Python wrapper
+_dot = np.dot
+
+
+def _mv(A: np.ndarray):
+    """The matrix-vector product to use with ``A`` (same numbers as ``A @ x``): ``np.dot``
+    (less call overhead than the matmul gufunc) for a matrix of at least two rows, where
+    both reach OpenBLAS's dgemv with the same kernel and arguments (numpy passes the
+    row-major no-transpose call, matmul the column-major transposed one, which OpenBLAS
+    maps onto each other); ``np.matmul`` otherwise (np.dot takes a single-row matrix as a
+    vector, ddot, and copies a non-contiguous one: other summations)."""
+    ok = A.ndim == 2 and A.shape[0] >= 2 and (A.flags.c_contiguous or A.flags.f_contiguous)
+    return _dot if ok else np.matmul
 
 
 class FollowerMLD:
@@ -164,6 +177,7 @@ class FollowerMLD:
         self._cw_t = ev[N].ct + ea[N].ct / f
         self._r_term = int(self._row_slices["terminal"][0])
         self._Lterm_u = self._L[self._r_term, :N].copy()
+        self._Lterm_u_list = self._Lterm_u.tolist()
 
     def _layout_variables(self, lay: Layout) -> None:
         """The index layout (kept as attributes: the hot path and the views read them)."""
@@ -214,11 +228,25 @@ class FollowerMLD:
         self._grid_lo = float(self.grid[0])
         self._grid_hi = float(self.grid[-1])
         self._Gflat = self.qp.G.ravel(order="F")
+        # views of the per-tick blocks (written in place; R.T: the same transposed view)
+        nuv = self._nuv
+        self._P_ue = self.qp.P[:nuv, :nuv]
+        self._c_ue = self.qp.c[:nuv]
+        self._G_ue = self.qp.G[:self.m_core, :nuv]
+        self._RT = self._R.T
+        # the per-tick matrix-vector products (see _mv)
+        self._Rt_mv, self._RT_mv, self._Lt_mv = _mv(self._Rt), _mv(self._RT), _mv(self._Lt)
+        self._xpm_mv, self._xps_mv = _mv(self._xp_mean_map), _mv(self._xp_spread_map)
+        self._dm_mv, self._ds_mv = _mv(self._d_mean_map), _mv(self._d_spread_map)
+        self._g0_ct = self._g_expr[0].ct if self._g_expr else None
+        self._dsp_last = self._d_spread_map[self.N - 1]
         assert np.shares_memory(self._Gflat, self.qp.G)
         self._vthr = self.params.moving_speed_mps
         self._nlp_min = float(self.neg_log_p.min())
         self._nlp_max = float(self.neg_log_p.max())
         self._nlp_mid = float(self.neg_log_p[self.M // 2])
+        self._zeros_G = [0.0] * self.G
+        self._mids_G = [self._nlp_mid] * self.G
         # the u/e blocks of P and G depend on the tick only through the events' scale: with
         # the events off they are the same every tick (rewritten only when they change)
         self._static_ue = False
@@ -272,7 +300,7 @@ class FollowerMLD:
         ub = qp.ub.tolist()
         self._event_bounds(lb, ub, events_active)
         dv0 = 1 if v_mps > self._vthr else 0
-        de0 = (1 if self._g0(self._theta) <= 0.0 else 0) if ref_active else 0
+        de0 = (1 if float(_dot(self._g0_ct, self._theta)) <= 0.0 else 0) if ref_active else 0
         cap, eb_stop = _INF, False
         if self._safe_stop:
             cap = self._safe_stop_cap(v_mps, a_mps2, x_m, beliefs)
@@ -343,7 +371,7 @@ class FollowerMLD:
             theta[TH_XP0] = ref_b.x_m[0] - x_m
             theta[self._s_mu] = ref_b.v_mps[: N + 1]
             sig = np.asarray(ref_b.v_std_mps[:Gn], dtype=float)
-            events_active = bool((sig > 0.0).any())
+            events_active = bool(_any(sig > 0.0))
         else:
             theta[TH_XP0] = 0.0
             theta[self._s_mu] = v_mps
@@ -378,26 +406,28 @@ class FollowerMLD:
 
     def _write_cost(self, events_active: bool) -> None:
         """P's u/e block (when it can have changed), c's u/e part and the dropped constant."""
-        qp = self.qp
         scale = self._scale
         scale[self.N:] = self._sigma
-        nuv = self._nuv
-        r0 = self._Rt @ self._theta
+        r0 = self._Rt_mv(self._Rt, self._theta)
         self._r0 = r0
         if events_active or not self._static_ue:
-            qp.P[:nuv, :nuv] = self._P_unit * np.outer(scale, scale)
-        qp.c[:nuv] = scale * (2.0 * (self._R.T @ (self._w * r0)))
-        self._const = float(self._w @ (r0 * r0))
+            # P_unit * outer(scale, scale), written in place
+            np.multiply(self._P_unit, scale[:, None] * scale, out=self._P_ue)
+        np.multiply(scale, 2.0 * self._RT_mv(self._RT, self._w * r0), out=self._c_ue)
+        self._const = float(_dot(self._w, r0 * r0))
 
     def _write_row_matrix(self, events_active: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """G's u/e block (when it can have changed) and the rows' theta terms ``Lt theta``.
         Returns ``(Lt theta, the scaled u/e block or None when not rewritten)``."""
-        lt = self._Lt @ self._theta
+        lt = self._Lt_mv(self._Lt, self._theta)
         self._lt = lt
         Ls = None
-        if events_active or not self._static_ue or not self._monotone:
+        if not self._monotone:
             Ls = self._L * self._scale
-            self.qp.G[:self.m_core, :self._nuv] = Ls
+            self._G_ue[...] = Ls
+        elif events_active or not self._static_ue:
+            # the monotone presolve does not read the scaled block: written in place
+            np.multiply(self._L, self._scale, out=self._G_ue)
         self._static_ue = not events_active
         return lt, Ls
 
@@ -416,9 +446,9 @@ class FollowerMLD:
                     lb[o_e + k], ub[o_e + k] = g_lo, g_hi
                     lb[o_t + k], ub[o_t + k] = self._nlp_min, self._nlp_max
         else:
-            for k in range(self.G):
-                lb[o_e + k] = ub[o_e + k] = 0.0
-                lb[o_t + k] = ub[o_t + k] = self._nlp_mid
+            G = self.G
+            lb[o_e:o_e + G] = ub[o_e:o_e + G] = self._zeros_G
+            lb[o_t:o_t + G] = ub[o_t:o_t + G] = self._mids_G
 
     def _presolve(self, v_mps: float, a_mps2: float, u_prev_mps2: float, dv0: int, de0: int,
                   ref_active: bool, presolve: bool, lb: list[float], ub: list[float],
@@ -429,8 +459,8 @@ class FollowerMLD:
         v_one = self._vthr + MODE_MARGIN
         if ref_active:
             # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
-            xp = ((self._xp_mean_map @ self._theta).tolist(),
-                  (self._xp_spread_map @ self._sigma).tolist())
+            xp = (self._xpm_mv(self._xp_mean_map, self._theta).tolist(),
+                  self._xps_mv(self._xp_spread_map, self._sigma).tolist())
         else:
             xp = None
         if self._monotone:
@@ -457,58 +487,54 @@ class FollowerMLD:
         v_one, v_zero = vthr + tie, vthr - tie
         rows = self._rows_list
         o_de, o_dv = self._s_de.start, self._s_dv.start
-        gv: list[float] = []
         # -- moving guard
-        r_vhi, r_vlo = rows["mode_v_hi"], rows["mode_v_lo"]
         lb[o_dv] = ub[o_dv] = float(dv0)
-        for k in range(N - 1):
-            y = vh[k] - vthr
-            mh = y if not y < 0.0 else 0.0  # np.maximum(y, 0.0)
-            y = vl[k] - vthr
+        gv: list[float] = []
+        mls = []
+        i = o_dv + 1
+        for vlk, vhk, r_lo, r_hi in zip(vl, vh, rows["mode_v_lo"], rows["mode_v_hi"], strict=True):
+            y = vhk - vthr
+            gv.append(-(y if not y < 0.0 else 0.0))  # -np.maximum(y, 0.0)
+            y = vlk - vthr
             ml = y if not y > 0.0 else 0.0  # np.minimum(y, 0.0)
-            gv.append(-mh)
-            r = r_vlo[k]
-            hl[r] = ml + vthr - ltl[r]
-            r = r_vhi[k]
-            hu[r] = vthr - ltl[r]
+            mls.append(ml)
+            hl[r_lo] = ml + vthr - ltl[r_lo]
+            hu[r_hi] = vthr - ltl[r_hi]
             if presolve:
-                one, zero = vl[k] > v_one, vh[k] < v_zero
-                lb[o_dv + 1 + k] = 1.0 if one else 0.0
-                ub[o_dv + 1 + k] = 0.0 if zero else 1.0
+                one, zero = vlk > v_one, vhk < v_zero
+                lb[i] = 1.0 if one else 0.0
+                ub[i] = 0.0 if zero else 1.0
                 if one or zero:  # the mode rows are then implied by the bounds that fixed it
-                    hu[r_vhi[k]] = inf
-                    hl[r_vlo[k]] = -inf
+                    hu[r_hi] = inf
+                    hl[r_lo] = -inf
             else:
-                lb[o_dv + 1 + k] = 0.0
-                ub[o_dv + 1 + k] = 1.0
-        for k in range(N - 1):
-            y = vl[k] - vthr
-            gv.append(y if not y > 0.0 else 0.0)
+                lb[i] = 0.0
+                ub[i] = 1.0
+            i += 1
+        gv += mls
         # -- emergency-braking mode
         if ref_active:
-            r_elo, r_ehi = rows["mode_e_lo"], rows["mode_e_hi"]
-            mls = []
+            mhs = []
             lb[o_de] = ub[o_de] = float(de0)
-            for k in range(N - 1):
-                y = ghi[k]
-                mh = y if not y < 0.0 else 0.0
-                y = glo[k]
-                ml = y if not y > 0.0 else 0.0
-                mls.append(mh)
-                gv.append(-ml)
-                r = r_ehi[k]
-                hu[r] = mh - ltl[r]
+            i = o_de + 1
+            for ghk, glk, r_lo, r_hi in zip(ghi, glo, rows["mode_e_lo"], rows["mode_e_hi"],
+                                            strict=True):
+                mh = ghk if not ghk < 0.0 else 0.0
+                mhs.append(mh)
+                gv.append(-(glk if not glk > 0.0 else 0.0))
+                hu[r_hi] = mh - ltl[r_hi]
                 if presolve:
-                    one, zero = ghi[k] < -tie, glo[k] > tie
-                    lb[o_de + 1 + k] = 1.0 if one else 0.0
-                    ub[o_de + 1 + k] = 0.0 if zero else 1.0
+                    one, zero = ghk < -tie, glk > tie
+                    lb[i] = 1.0 if one else 0.0
+                    ub[i] = 0.0 if zero else 1.0
                     if one or zero:  # implied by the bounds that fixed the mode
-                        hl[r_elo[k]] = -inf
-                        hu[r_ehi[k]] = inf
+                        hl[r_lo] = -inf
+                        hu[r_hi] = inf
                 else:
-                    lb[o_de + 1 + k] = 0.0
-                    ub[o_de + 1 + k] = 1.0
-            gv += mls
+                    lb[i] = 0.0
+                    ub[i] = 1.0
+                i += 1
+            gv += mhs
         else:
             for k in range(N):
                 lb[o_de + k] = ub[o_de + k] = 0.0
@@ -558,7 +584,7 @@ class FollowerMLD:
         theta = self._theta
         r = self._r_term
         b = self._b_ego
-        w0 = float(self._cw_t @ theta) + b / self._f  # w's part without the inputs
+        w0 = float(_dot(self._cw_t, theta)) + b / self._f  # w's part without the inputs
         wl = wh = w0
         for c, lo_, hi_ in zip(self._cw_u_list, ulo, uhi, strict=True):
             if c >= 0.0:
@@ -568,7 +594,9 @@ class FollowerMLD:
                 wl += c * hi_
                 wh += c * lo_
         alpha, beta = stop_secant(wl, wh, b)
-        gu = self._Lterm_u - alpha * self._cw_u
+        # L_term,u - alpha c_w,u on Python floats (the same product and difference)
+        gu = [lt_ - alpha * c for lt_, c in zip(self._Lterm_u_list, self._cw_u_list,
+                                                 strict=True)]
         self.qp.G[r, :N] = gu
         # the predecessor's stopping distance from its lowest speed (mean - span std, >= 0)
         vpl = float(theta[self._th_mu[N]]) - self._span * self._ref_std_N
@@ -581,10 +609,10 @@ class FollowerMLD:
         if not presolve:
             return False
         low = 0.0
-        for g, lo_, hi_ in zip(gu.tolist(), ulo, uhi, strict=True):
+        for g, lo_, hi_ in zip(gu, ulo, uhi, strict=True):
             low += g * lo_ if g >= 0.0 else g * hi_
         if tight is None:  # the events' box (nominal reading)
-            low -= float(self._d_spread_map[N - 1] @ self._sigma)
+            low -= float(_dot(self._dsp_last, self._sigma))
         if low > bound:  # implied by the bounds
             hl[r] = -_INF
             return True
@@ -605,25 +633,27 @@ class FollowerMLD:
             vmax = self.params.speed_max_mps
             r_slo, r_shi = rows["speed_lo"], rows["speed_hi"]
             sv_off = True
-            for k in range(N):
-                if v_lo[k + 1] > 0.0:
-                    hl[r_slo[k]] = -inf
+            for vlk, vhk, r_lo, r_hi in zip(v_lo[1:N + 1], v_hi[1:N + 1], r_slo, r_shi,
+                                            strict=True):
+                if vlk > 0.0:
+                    hl[r_lo] = -inf
                 else:
                     sv_off = False
-                if v_hi[k + 1] < vmax:
-                    hu[r_shi[k]] = inf
+                if vhk < vmax:
+                    hu[r_hi] = inf
                 else:
                     sv_off = False
             if ref_active:
-                dmt = (self._d_mean_map @ self._theta).tolist()
-                dss = ((self._d_spread_map @ self._sigma).tolist() if gap_dev is None
+                dmt = self._dm_mv(self._d_mean_map, self._theta).tolist()
+                dss = (self._ds_mv(self._d_spread_map, self._sigma).tolist() if gap_dev is None
                        else gap_dev)
                 dcm = self._d_cm
                 r_gap = rows["gap"]
                 s_off = True
-                for k in range(N):
-                    if dmt[k] - dss[k] - x_hi[k + 1] - dcm * v_hi[k + 1] > 0.0:
-                        hl[r_gap[k]] = -inf
+                for dm, ds, xh, vh, r in zip(dmt, dss, x_hi[1:N + 1], v_hi[1:N + 1], r_gap,
+                                             strict=True):
+                    if dm - ds - xh - dcm * vh > 0.0:
+                        hl[r] = -inf
                     else:
                         s_off = False
                 if not terminal_off:
@@ -650,25 +680,22 @@ class FollowerMLD:
         dk = [x - umin for x in u_hi]
         gv += dk
         gv += dk
-        r_eb = self._rows_list["eb"]
-        for k in range(N):
-            r = r_eb[k]
-            hu[r] = umin + 2.0 * dk[k] - ltl[r]
+        for k, (r, d) in enumerate(zip(self._rows_list["eb"], dk, strict=True)):
             # with either mode fixed to 0 the row reads u(k) <= u_hi(k): implied
-            if presolve and (ub[o_de + k] == 0.0 or ub[o_dv + k] == 0.0):
-                hu[r] = _INF
+            hu[r] = (_INF if presolve and (ub[o_de + k] == 0.0 or ub[o_dv + k] == 0.0)
+                     else umin + 2.0 * d - ltl[r])
         # -- comfort rows, relaxed by delta_e (big-M from the input bounds); while moving, EB
         # mode means u = u_min: the upper comfort bound then holds by itself, so it needs no
         # relaxation (exact, and a much tighter relaxation)
         tsmin, tsmax = ts * umin, ts * umax
         prev_hi = prev_lo = u_prev_mps2
         mdn = []
-        for k in range(N):
+        for uhk, ulk, lbk in zip(u_hi, u_lo, lb[o_dv:o_dv + N], strict=True):
             y = tsmin - (umin - prev_hi)
             mdn.append(0.0 if 0.0 >= y else y)  # np.maximum(0.0, y)
-            y = u_hi[k] - prev_lo - tsmax
-            gv.append(-(0.0 if lb[o_dv + k] == 1.0 or 0.0 >= y else y))
-            prev_hi, prev_lo = u_hi[k], u_lo[k]
+            y = uhk - prev_lo - tsmax
+            gv.append(-(0.0 if lbk == 1.0 or 0.0 >= y else y))
+            prev_hi, prev_lo = uhk, ulk
         gv += mdn
 
     def _eb_hold_rows(self, u_hi: list[float], presolve: bool, hu: list[float],
@@ -678,15 +705,10 @@ class FollowerMLD:
         u_hi(k) <= 0. The big-M values are appended to ``gv``."""
         inf = _INF
         o_de = self._s_de.start
-        r_h = self._rows_list["eb_hold"]
-        for k in range(self.N):
-            y = u_hi[k]
+        for y, r, ubk in zip(u_hi, self._rows_list["eb_hold"], ub[o_de:o_de + self.N], strict=True):
             mk = y if y > 0.0 else 0.0
             gv.append(mk)
-            r = r_h[k]
-            hu[r] = mk - ltl[r]
-            if presolve and (ub[o_de + k] == 0.0 or mk == 0.0):
-                hu[r] = inf
+            hu[r] = inf if presolve and (ubk == 0.0 or mk == 0.0) else mk - ltl[r]
 
     def _g0(self, theta: np.ndarray) -> float:
         g = self._g_expr[0]
