@@ -73,6 +73,7 @@ class Predictor:
         self.step_us = int(round(step_s * US_PER_S))
         self.fresh_age_us = int(round(fresh_age_s * US_PER_S))
         self._k = np.arange(horizon_steps + 1, dtype=float)
+        self._k_ts = self._k * step_s  # the horizon's offsets k t_s (the same product per tick)
         self._models: dict[tuple[int, int], object] = {}
         self._beliefs: dict[tuple[int, int, str], Belief] = {}
         self._now_us = -1
@@ -230,7 +231,7 @@ class Predictor:
 
     def _gp(self, pkt: Beacon, age_us: int) -> Belief:
         model = self.gp_model(pkt)
-        q = (age_us + pkt.t_gen_us - pkt.plan_t_us) / US_PER_S + self._k * self.step_s
+        q = (age_us + pkt.t_gen_us - pkt.plan_t_us) / US_PER_S + self._k_ts
         mean, std, x0 = model.speed_and_start(q, pkt.plan_x_m[0])
         if self.clip and _min_reduce(mean) < 0.0:
             if mean[0] < 0.0:
@@ -269,8 +270,10 @@ def _belief(sender: int, source: str, age_s: float, x: np.ndarray, v: np.ndarray
             std: np.ndarray, a: np.ndarray, u: float) -> Belief:
     """A :class:`Belief` on arrays made here (float, owned by nobody else): they are frozen in
     place instead of copied (``Belief.create`` copies)."""
-    for arr in (x, v, std, a):
-        arr.setflags(write=False)
+    x.setflags(write=False)
+    v.setflags(write=False)
+    std.setflags(write=False)
+    a.setflags(write=False)
     return Belief(int(sender), source, float(age_s), x, v, std, a, float(u))
 
 

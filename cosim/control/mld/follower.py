@@ -33,7 +33,7 @@ __all__ = ["FollowerMLD"]
 
 _INF = math.inf
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper
-_dot = np.dot
+_dot = getattr(np.dot, "_implementation", np.dot)  # np.dot without the array-function dispatch
 
 
 def _mv(A: np.ndarray):
