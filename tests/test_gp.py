@@ -731,3 +731,35 @@ def test_gp_package_imports_flow_one_way_and_the_optimiser_knows_no_gp() -> None
         return ok
 
     assert all(acyclic(m) for m in deps)
+
+
+def test_scenario_gtol_reaches_the_platoon_fits() -> None:
+    """``gp.gtol`` is the senders' fit tolerance: the platoon's fit equals a direct fit with
+    that ``gtol`` (the seed grid off, so only the CG moves the start), a loose tolerance stops
+    elsewhere than a tight one, and bad values name the key."""
+    from cosim import ConfigError, Scenario
+    from cosim.parts.sender import GPFits, Sender
+
+    v = np.array([20.0, 20.3, 20.1, 20.6, 20.4])
+    start = (1.0, 0.1)
+
+    def fitted(gtol: float) -> tuple[float, ...]:
+        cfg = Scenario().with_overrides({"gp.gtol": gtol, "gp.seed_grid": False}).gp
+        fits = GPFits(cfg, 0.1)
+        s = Sender(1, 7, 0.1, 20.0, fits)
+        s.samples = v
+        s.gp_params = (*start, 1.0)
+        fits.schedule(0, s)
+        fits.fit_due(0)
+        return s.gp_params[:2]
+
+    times = (np.arange(5.0) - 4.0) * 0.1
+    direct = {g: tuple(float(x) for x in fit_gp(times, v, init=start, gtol=g,
+                                                 grid_points=None).params[:2])
+              for g in (1e-5, 0.5)}
+    tight, loose = fitted(1e-5), fitted(0.5)
+    assert tight == direct[1e-5]
+    assert loose == direct[0.5]
+    assert tight != loose
+    with pytest.raises(ConfigError, match="gp.gtol"):
+        Scenario().with_overrides({"gp.gtol": 0.0})
