@@ -129,7 +129,11 @@ class FollowerMLD:
         self._nuv = N + Gn  # u and e are the first N + G variables
         assert np.array_equal(np.r_[self.iu, self.ie], np.arange(self._nuv))
         self._sigma = np.zeros(Gn)
+        self._sigma_zero = True  # sigma (and the events' part of the scale) all 0.0
         self._scale = np.ones(N + Gn)
+        self._scale_zero = False  # the events' part of the scale all 0.0
+        self._wr_buf = np.zeros(self._R.shape[0])  # w * r0 and r0 * r0 (per tick)
+        self._rr_buf = np.zeros(self._R.shape[0])
         self._tick: TickData | None = None
 
         # ---- presolve: the interval model and the predecessor's position maps --------------
@@ -370,16 +374,17 @@ class FollowerMLD:
         if ref_active:
             theta[TH_XP0] = ref_b.x_m[0] - x_m
             theta[self._s_mu] = ref_b.v_mps[: N + 1]
-            sig = np.asarray(ref_b.v_std_mps[:Gn], dtype=float)
-            events_active = bool(_any(sig > 0.0))
+            # written straight into sigma (the same float64 values), zeroed if all are 0
+            sigma[:] = ref_b.v_std_mps[:Gn]
+            events_active = bool(_any(sigma > 0.0))
+            self._sigma_zero = False
         else:
             theta[TH_XP0] = 0.0
             theta[self._s_mu] = v_mps
             events_active = False
-        if events_active:
-            sigma[:] = sig
-        else:
+        if not events_active and not self._sigma_zero:
             sigma[:] = 0.0
+            self._sigma_zero = True
         active = [ref_active]
         for i, i0, iv in self._nb_slots:
             b = beliefs.get(i)
@@ -407,14 +412,19 @@ class FollowerMLD:
     def _write_cost(self, events_active: bool) -> None:
         """P's u/e block (when it can have changed), c's u/e part and the dropped constant."""
         scale = self._scale
-        scale[self.N:] = self._sigma
+        if not (self._sigma_zero and self._scale_zero):  # else already all 0.0
+            scale[self.N:] = self._sigma
+            self._scale_zero = self._sigma_zero
         r0 = self._Rt_mv(self._Rt, self._theta)
         self._r0 = r0
         if events_active or not self._static_ue:
             # P_unit * outer(scale, scale), written in place
             np.multiply(self._P_unit, scale[:, None] * scale, out=self._P_ue)
-        np.multiply(scale, 2.0 * self._RT_mv(self._RT, self._w * r0), out=self._c_ue)
-        self._const = float(_dot(self._w, r0 * r0))
+        w, wr, rr = self._w, self._wr_buf, self._rr_buf
+        np.multiply(w, r0, out=wr)
+        np.multiply(scale, 2.0 * self._RT_mv(self._RT, wr), out=self._c_ue)
+        np.multiply(r0, r0, out=rr)
+        self._const = float(_dot(w, rr))
 
     def _write_row_matrix(self, events_active: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """G's u/e block (when it can have changed) and the rows' theta terms ``Lt theta``.
