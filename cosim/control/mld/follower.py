@@ -257,6 +257,12 @@ class FollowerMLD:
         # the guard's and the EB mode's rows of the constraint matrix (non-monotone presolve)
         self._r_vhi = self._row_slices["mode_v_hi"]
         self._r_elo = self._row_slices["mode_e_lo"]
+        # the events' spread terms with sigma all 0.0 (the same products on the same zero
+        # array, computed once: the ticks with the events off reuse them)
+        assert not _any(self._sigma)
+        self._xps_zero = self._xps_mv(self._xp_spread_map, self._sigma).tolist()
+        self._ds_zero = self._ds_mv(self._d_spread_map, self._sigma).tolist()
+        self._dsp_zero = float(_dot(self._dsp_last, self._sigma))
 
     # ------------------------------------------------------------------------------------------
     # per tick
@@ -470,7 +476,8 @@ class FollowerMLD:
         if ref_active:
             # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
             xp = (self._xpm_mv(self._xp_mean_map, self._theta).tolist(),
-                  self._xps_mv(self._xp_spread_map, self._sigma).tolist())
+                  self._xps_mv(self._xp_spread_map, self._sigma).tolist()
+                  if not self._sigma_zero else self._xps_zero[:])
         else:
             xp = None
         if self._monotone:
@@ -622,7 +629,8 @@ class FollowerMLD:
         for g, lo_, hi_ in zip(gu, ulo, uhi, strict=True):
             low += g * lo_ if g >= 0.0 else g * hi_
         if tight is None:  # the events' box (nominal reading)
-            low -= float(_dot(self._dsp_last, self._sigma))
+            low -= (self._dsp_zero if self._sigma_zero
+                    else float(_dot(self._dsp_last, self._sigma)))
         if low > bound:  # implied by the bounds
             hl[r] = -_INF
             return True
@@ -655,8 +663,8 @@ class FollowerMLD:
                     sv_off = False
             if ref_active:
                 dmt = self._dm_mv(self._d_mean_map, self._theta).tolist()
-                dss = (self._ds_mv(self._d_spread_map, self._sigma).tolist() if gap_dev is None
-                       else gap_dev)
+                dss = (gap_dev if gap_dev is not None else self._ds_zero if self._sigma_zero
+                       else self._ds_mv(self._d_spread_map, self._sigma).tolist())
                 dcm = self._d_cm
                 r_gap = rows["gap"]
                 s_off = True
