@@ -228,6 +228,15 @@ class FollowerMLD:
             tail.append(flat("eb_hold", self.ide))
         self._f_all = np.concatenate(parts + tail)
         self._f_noref = np.concatenate(parts[:2] + tail)
+        # with the terminal row's u coefficients last (written in the same flat assignment;
+        # its entries are disjoint from the others': u columns against e and v columns)
+        self._f_all_term = None
+        if self._terminal:
+            self._f_all_term = np.concatenate(
+                [self._f_all, np.arange(self.N) * m_all + self._r_term])
+            assert np.unique(self._f_all_term).size == self._f_all_term.size
+        self._gu_term: list[float] | None = None
+        self._i_mu_N = int(self._th_mu[self.N])
         self._rows_list = {kind: r.tolist() for kind, r in self._row_slices.items()}
         self._grid_lo = float(self.grid[0])
         self._grid_hi = float(self.grid[-1])
@@ -328,6 +337,7 @@ class FollowerMLD:
         gv = self._mode_rows(vl, vh, ghi, glo, dv0, de0, ref_active, presolve, hl, hu, lb, ub,
                              ltl)
         gap_dev, term_off = None, True
+        self._gu_term = None
         if self._safety and ref_active:
             if self._terminal:
                 self._ref_std_N = float(beliefs[self.ref].v_std_mps[N])
@@ -339,7 +349,13 @@ class FollowerMLD:
         self._eb_comfort_rows(u_lo, u_hi, u_prev_mps2, presolve, hu, lb, ub, ltl, gv)
         if self._hold:
             self._eb_hold_rows(u_hi, presolve, hu, ub, ltl, gv)
-        self._Gflat[self._f_all if ref_active else self._f_noref] = gv
+        if not ref_active:
+            self._Gflat[self._f_noref] = gv
+        elif self._gu_term is not None:  # the terminal row's u coefficients, this tick's
+            gv += self._gu_term
+            self._Gflat[self._f_all_term] = gv
+        else:
+            self._Gflat[self._f_all] = gv
         m = self.m_core
         qp.hl[:m] = hl
         qp.hu[:m] = hu
@@ -595,8 +611,9 @@ class FollowerMLD:
                       hl: list[float], ltl: list[float], tight: list[float] | None) -> bool:
         """The terminal safe-stopping row: d(N) + v_p,lo(N)^2 / (2 b_p) - (alpha w + beta)
         + s >= margin, ``alpha w + beta`` the secant of the ego's stopping distance over the
-        interval of w = v(N) + (a(N) + b) / f on the presolved input box. Writes its u
-        coefficients and its bound; returns True when the bounds imply it (dropped)."""
+        interval of w = v(N) + (a(N) + b) / f on the presolved input box. Writes its bound and
+        keeps its u coefficients (``_gu_term``, for the flat G write); returns True when the
+        bounds imply it (dropped)."""
         N = self.N
         theta = self._theta
         r = self._r_term
@@ -614,9 +631,9 @@ class FollowerMLD:
         # L_term,u - alpha c_w,u on Python floats (the same product and difference)
         gu = [lt_ - alpha * c for lt_, c in zip(self._Lterm_u_list, self._cw_u_list,
                                                  strict=True)]
-        self.qp.G[r, :N] = gu
+        self._gu_term = gu  # written into G with update()'s flat assignment
         # the predecessor's stopping distance from its lowest speed (mean - span std, >= 0)
-        vpl = float(theta[self._th_mu[N]]) - self._span * self._ref_std_N
+        vpl = float(theta[self._i_mu_N]) - self._span * self._ref_std_N
         vpl = vpl if vpl > 0.0 else 0.0
         bound = (self.params.terminal_margin_m - ltl[r] + alpha * w0 + beta
                  - vpl * vpl / (2.0 * self._b_pred))
