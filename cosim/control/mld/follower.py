@@ -129,7 +129,11 @@ class FollowerMLD:
         self._nuv = N + Gn  # u and e are the first N + G variables
         assert np.array_equal(np.r_[self.iu, self.ie], np.arange(self._nuv))
         self._sigma = np.zeros(Gn)
+        self._sigma_zero = True  # sigma (and the events' part of the scale) all 0.0
         self._scale = np.ones(N + Gn)
+        self._scale_zero = False  # the events' part of the scale all 0.0
+        self._wr_buf = np.zeros(self._R.shape[0])  # w * r0 and r0 * r0 (per tick)
+        self._rr_buf = np.zeros(self._R.shape[0])
         self._tick: TickData | None = None
 
         # ---- presolve: the interval model and the predecessor's position maps --------------
@@ -224,6 +228,15 @@ class FollowerMLD:
             tail.append(flat("eb_hold", self.ide))
         self._f_all = np.concatenate(parts + tail)
         self._f_noref = np.concatenate(parts[:2] + tail)
+        # with the terminal row's u coefficients last (written in the same flat assignment;
+        # its entries are disjoint from the others': u columns against e and v columns)
+        self._f_all_term = None
+        if self._terminal:
+            self._f_all_term = np.concatenate(
+                [self._f_all, np.arange(self.N) * m_all + self._r_term])
+            assert np.unique(self._f_all_term).size == self._f_all_term.size
+        self._gu_term: list[float] | None = None
+        self._i_mu_N = int(self._th_mu[self.N])
         self._rows_list = {kind: r.tolist() for kind, r in self._row_slices.items()}
         self._grid_lo = float(self.grid[0])
         self._grid_hi = float(self.grid[-1])
@@ -253,6 +266,12 @@ class FollowerMLD:
         # the guard's and the EB mode's rows of the constraint matrix (non-monotone presolve)
         self._r_vhi = self._row_slices["mode_v_hi"]
         self._r_elo = self._row_slices["mode_e_lo"]
+        # the events' spread terms with sigma all 0.0 (the same products on the same zero
+        # array, computed once: the ticks with the events off reuse them)
+        assert not _any(self._sigma)
+        self._xps_zero = self._xps_mv(self._xp_spread_map, self._sigma).tolist()
+        self._ds_zero = self._ds_mv(self._d_spread_map, self._sigma).tolist()
+        self._dsp_zero = float(_dot(self._dsp_last, self._sigma))
 
     # ------------------------------------------------------------------------------------------
     # per tick
@@ -318,6 +337,7 @@ class FollowerMLD:
         gv = self._mode_rows(vl, vh, ghi, glo, dv0, de0, ref_active, presolve, hl, hu, lb, ub,
                              ltl)
         gap_dev, term_off = None, True
+        self._gu_term = None
         if self._safety and ref_active:
             if self._terminal:
                 self._ref_std_N = float(beliefs[self.ref].v_std_mps[N])
@@ -329,7 +349,13 @@ class FollowerMLD:
         self._eb_comfort_rows(u_lo, u_hi, u_prev_mps2, presolve, hu, lb, ub, ltl, gv)
         if self._hold:
             self._eb_hold_rows(u_hi, presolve, hu, ub, ltl, gv)
-        self._Gflat[self._f_all if ref_active else self._f_noref] = gv
+        if not ref_active:
+            self._Gflat[self._f_noref] = gv
+        elif self._gu_term is not None:  # the terminal row's u coefficients, this tick's
+            gv += self._gu_term
+            self._Gflat[self._f_all_term] = gv
+        else:
+            self._Gflat[self._f_all] = gv
         m = self.m_core
         qp.hl[:m] = hl
         qp.hu[:m] = hu
@@ -370,16 +396,17 @@ class FollowerMLD:
         if ref_active:
             theta[TH_XP0] = ref_b.x_m[0] - x_m
             theta[self._s_mu] = ref_b.v_mps[: N + 1]
-            sig = np.asarray(ref_b.v_std_mps[:Gn], dtype=float)
-            events_active = bool(_any(sig > 0.0))
+            # written straight into sigma (the same float64 values), zeroed if all are 0
+            sigma[:] = ref_b.v_std_mps[:Gn]
+            events_active = bool(_any(sigma > 0.0))
+            self._sigma_zero = False
         else:
             theta[TH_XP0] = 0.0
             theta[self._s_mu] = v_mps
             events_active = False
-        if events_active:
-            sigma[:] = sig
-        else:
+        if not events_active and not self._sigma_zero:
             sigma[:] = 0.0
+            self._sigma_zero = True
         active = [ref_active]
         for i, i0, iv in self._nb_slots:
             b = beliefs.get(i)
@@ -407,14 +434,19 @@ class FollowerMLD:
     def _write_cost(self, events_active: bool) -> None:
         """P's u/e block (when it can have changed), c's u/e part and the dropped constant."""
         scale = self._scale
-        scale[self.N:] = self._sigma
+        if not (self._sigma_zero and self._scale_zero):  # else already all 0.0
+            scale[self.N:] = self._sigma
+            self._scale_zero = self._sigma_zero
         r0 = self._Rt_mv(self._Rt, self._theta)
         self._r0 = r0
         if events_active or not self._static_ue:
             # P_unit * outer(scale, scale), written in place
             np.multiply(self._P_unit, scale[:, None] * scale, out=self._P_ue)
-        np.multiply(scale, 2.0 * self._RT_mv(self._RT, self._w * r0), out=self._c_ue)
-        self._const = float(_dot(self._w, r0 * r0))
+        w, wr, rr = self._w, self._wr_buf, self._rr_buf
+        np.multiply(w, r0, out=wr)
+        np.multiply(scale, 2.0 * self._RT_mv(self._RT, wr), out=self._c_ue)
+        np.multiply(r0, r0, out=rr)
+        self._const = float(_dot(w, rr))
 
     def _write_row_matrix(self, events_active: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """G's u/e block (when it can have changed) and the rows' theta terms ``Lt theta``.
@@ -460,7 +492,8 @@ class FollowerMLD:
         if ref_active:
             # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
             xp = (self._xpm_mv(self._xp_mean_map, self._theta).tolist(),
-                  self._xps_mv(self._xp_spread_map, self._sigma).tolist())
+                  self._xps_mv(self._xp_spread_map, self._sigma).tolist()
+                  if not self._sigma_zero else self._xps_zero[:])
         else:
             xp = None
         if self._monotone:
@@ -578,8 +611,9 @@ class FollowerMLD:
                       hl: list[float], ltl: list[float], tight: list[float] | None) -> bool:
         """The terminal safe-stopping row: d(N) + v_p,lo(N)^2 / (2 b_p) - (alpha w + beta)
         + s >= margin, ``alpha w + beta`` the secant of the ego's stopping distance over the
-        interval of w = v(N) + (a(N) + b) / f on the presolved input box. Writes its u
-        coefficients and its bound; returns True when the bounds imply it (dropped)."""
+        interval of w = v(N) + (a(N) + b) / f on the presolved input box. Writes its bound and
+        keeps its u coefficients (``_gu_term``, for the flat G write); returns True when the
+        bounds imply it (dropped)."""
         N = self.N
         theta = self._theta
         r = self._r_term
@@ -597,9 +631,9 @@ class FollowerMLD:
         # L_term,u - alpha c_w,u on Python floats (the same product and difference)
         gu = [lt_ - alpha * c for lt_, c in zip(self._Lterm_u_list, self._cw_u_list,
                                                  strict=True)]
-        self.qp.G[r, :N] = gu
+        self._gu_term = gu  # written into G with update()'s flat assignment
         # the predecessor's stopping distance from its lowest speed (mean - span std, >= 0)
-        vpl = float(theta[self._th_mu[N]]) - self._span * self._ref_std_N
+        vpl = float(theta[self._i_mu_N]) - self._span * self._ref_std_N
         vpl = vpl if vpl > 0.0 else 0.0
         bound = (self.params.terminal_margin_m - ltl[r] + alpha * w0 + beta
                  - vpl * vpl / (2.0 * self._b_pred))
@@ -612,7 +646,8 @@ class FollowerMLD:
         for g, lo_, hi_ in zip(gu, ulo, uhi, strict=True):
             low += g * lo_ if g >= 0.0 else g * hi_
         if tight is None:  # the events' box (nominal reading)
-            low -= float(_dot(self._dsp_last, self._sigma))
+            low -= (self._dsp_zero if self._sigma_zero
+                    else float(_dot(self._dsp_last, self._sigma)))
         if low > bound:  # implied by the bounds
             hl[r] = -_INF
             return True
@@ -645,8 +680,8 @@ class FollowerMLD:
                     sv_off = False
             if ref_active:
                 dmt = self._dm_mv(self._d_mean_map, self._theta).tolist()
-                dss = (self._ds_mv(self._d_spread_map, self._sigma).tolist() if gap_dev is None
-                       else gap_dev)
+                dss = (gap_dev if gap_dev is not None else self._ds_zero if self._sigma_zero
+                       else self._ds_mv(self._d_spread_map, self._sigma).tolist())
                 dcm = self._d_cm
                 r_gap = rows["gap"]
                 s_off = True
