@@ -60,6 +60,9 @@ class LeaderMPC:
         P[:n, :n] = 2.0 * (params.speed_weight * tv.T @ tv + params.accel_weight * ta.T @ ta)
         P[n:, n:] = 2.0 * params.slack_weight * np.eye(n)
         self._tv, self._ta = tv, ta
+        # the views the per-tick products read (the same strided views as before)
+        self._s_v, self._s_a = self._s[:, 1, :], self._s[:, 2, :]
+        self._tv_t, self._ta_t = tv.T, ta.T
         d = np.eye(n) - np.eye(n, k=-1)
         eye = np.eye(n)
         z = np.zeros((n, n))
@@ -81,18 +84,28 @@ class LeaderMPC:
     def _vectors(self, obs: Observation):
         p, n = self.p, self.p.horizon_steps
         z0 = np.array([0.0, obs.v_mps, obs.a_mps2])
-        v_free = self._s[:, 1, :] @ z0
-        a_free = self._s[:, 2, :] @ z0
+        v_free = self._s_v @ z0
+        a_free = self._s_a @ z0
         vref = self.reference.speed_mps(obs.t_s + self._times)
         c = np.zeros(2 * n)
-        c[:n] = 2.0 * (p.speed_weight * self._tv.T @ (v_free - vref)
-                       + p.accel_weight * self._ta.T @ a_free)
-        e0 = np.zeros(n)
-        e0[0] = obs.u_prev_mps2
-        h_l = np.concatenate([p.accel_min_mps2 - a_free, -v_free, np.full(n, -np.inf),
-                              p.step_s * p.input_min_mps2 + e0])
-        h_u = np.concatenate([p.accel_max_mps2 - a_free, np.full(n, np.inf),
-                              p.speed_max_mps - v_free, p.step_s * p.input_max_mps2 + e0])
+        c[:n] = 2.0 * (p.speed_weight * self._tv_t @ (v_free - vref)
+                       + p.accel_weight * self._ta_t @ a_free)
+        # the four blocks of the row bounds written in place (the same elementwise operations;
+        # the comfort rows: t_s u_min + e0 with e0 = (u_prev, 0, ..., 0), and x + 0.0 == x)
+        h_l = np.empty(4 * n)
+        h_u = np.empty(4 * n)
+        np.subtract(p.accel_min_mps2, a_free, out=h_l[:n])
+        np.negative(v_free, out=h_l[n:2 * n])
+        h_l[2 * n:3 * n] = -np.inf
+        lo = p.step_s * p.input_min_mps2
+        h_l[3 * n:] = lo + 0.0
+        h_l[3 * n] = lo + float(obs.u_prev_mps2)
+        np.subtract(p.accel_max_mps2, a_free, out=h_u[:n])
+        h_u[n:2 * n] = np.inf
+        np.subtract(p.speed_max_mps, v_free, out=h_u[2 * n:3 * n])
+        hi = p.step_s * p.input_max_mps2
+        h_u[3 * n:] = hi + 0.0
+        h_u[3 * n] = hi + float(obs.u_prev_mps2)
         return c, h_l, h_u
 
     def tick(self, obs: Observation) -> Command:
@@ -108,7 +121,7 @@ class LeaderMPC:
         status = self._solver.solve()
         solved = status == piqp.PIQP_SOLVED
         if solved:
-            u_seq = np.clip(self._solver.result.x[:n], p.input_min_mps2, p.input_max_mps2)
+            u_seq = self._solver.result.x[:n].clip(p.input_min_mps2, p.input_max_mps2)
         else:
             self.failures += 1
             u_seq = np.full(n, p.input_min_mps2)
