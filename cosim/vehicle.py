@@ -341,10 +341,11 @@ class Plant:
         if self.ended_at_s is not None:
             return
         s = self.state
-        new = s @ self._phi_t + np.outer(self.u_mps2, self._gamma)
+        # np.outer's product of the two (1-D) vectors, without its wrapper
+        new = s @ self._phi_t + np.multiply(self.u_mps2[:, None], self._gamma[None, :])
         v_new = new[:, 1]
         neg = v_new < 0.0
-        if neg.any():
+        if np.count_nonzero(neg):
             # Reached standstill inside the step: stop at the zero crossing (speed assumed
             # linear over the step, error O(h^2 jerk)), stay stopped with zero acceleration.
             v0 = s[neg, 1]
@@ -420,7 +421,7 @@ class Plant:
     def _step_stop(self, s: np.ndarray, new: np.ndarray) -> None:
         """``"stop"``: contacts in time order; each puts its pair at rest in contact."""
         rest = self._at_rest
-        if rest.any():
+        if np.count_nonzero(rest):
             new[rest] = s[rest]  # at rest: position held, v = a = 0, the input ignored
         contact = self._in_collision
         h, L = self.step_s, self.params.length_m
