@@ -102,7 +102,7 @@ class Search:
         ints = self._int
         if ints.size:
             binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
-            nocost = (p.c[ints] == 0.0) & ~(p.P[:, ints] != 0.0).any(axis=0)
+            nocost = (p.c[ints] == 0.0) & ~np.logical_or.reduce(p.P[:, ints] != 0.0, axis=0)
             self._free_bin = ints[binary & nocost]
         self._int_nz = None
         self._gc = {}
@@ -198,12 +198,12 @@ class Search:
         ev = self._ev
         e = z[ev.e_index]
         g = self._grid
-        d = np.abs(e[:, None] - g[None, :]).min(axis=1) / self._spacing
+        d = np.minimum.reduce(np.abs(e[:, None] - g[None, :]), axis=1) / self._spacing
         d = np.where(lb[ev.e_index] < ub[ev.e_index], d, 0.0)
-        j = int(np.argmax(d))
+        j = int(d.argmax())
         if d[j] <= 1e-9:
             return -1, 0.0, 0.0
-        k = int(np.searchsorted(g, e[j]))  # g[k-1] < e <= g[k]
+        k = int(g.searchsorted(e[j]))  # g[k-1] < e <= g[k]
         k = min(max(k, 1), g.size - 1)
         return int(ev.e_index[j]), float(g[k - 1]), float(g[k])
 
@@ -239,7 +239,7 @@ class Search:
             if branch[0] >= 0:
                 return branch
         if frac is not None:
-            j = int(np.argmax(frac))
+            j = int(frac.argmax())
             if frac[j] > 1e-9:
                 zi = z[self._int]
                 return int(self._int[j]), math.floor(zi[j]), math.floor(zi[j]) + 1.0
@@ -253,7 +253,7 @@ class Search:
         st, z, n_qp, _ = self._nodes.solve(lb, ub)
         if st == OK:
             if ev is not None:
-                j = np.searchsorted(self._mid, z[ev.e_index])
+                j = self._mid.searchsorted(z[ev.e_index])
                 z[ev.t_index] = self._phi_flat.take(self._gi_off + j)
             obj = self.problem.objective(z)
             return BnBResult("optimal", z, obj, 1, n_qp, 0.0, bound=obj,
