@@ -428,9 +428,10 @@ class Plant:
         paths = None
         while True:
             end_gaps = (new[:-1, 0] - new[1:, 0] - L) if paths is None else paths.end_gaps_m()
-            rear = np.flatnonzero((end_gaps <= 0.0) & ~contact[1:]) + 1
-            if not rear.size:
+            onset = (end_gaps <= 0.0) & ~contact[1:]
+            if not np.count_nonzero(onset):
                 break
+            rear = onset.nonzero()[0] + 1
             if paths is None:
                 paths = SubStepPaths(s, new, h, L)
             th = paths.first_contact(rear)
@@ -452,8 +453,11 @@ class Plant:
             new[now, 0] = paths.rest_x_m[now]
             new[now, 1:] = 0.0
             self._at_rest |= now
+            end_gaps = None
         self.state = new
-        np.minimum(self.min_gap_m[1:], self.gaps_m(), out=self.min_gap_m[1:])
+        # without a contact ``new`` is unchanged since end_gaps (the same gaps as gaps_m())
+        gaps = self.gaps_m() if end_gaps is None else end_gaps
+        np.minimum(self.min_gap_m[1:], gaps, out=self.min_gap_m[1:])
         self.collision_time_s[1:] += contact[1:] * h
 
     def _step_end(self, s: np.ndarray, new: np.ndarray) -> None:
