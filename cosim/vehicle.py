@@ -124,8 +124,9 @@ def euler_rollout(x_m: float, v_mps: float, a_mps2: float, u_mps2: np.ndarray, t
     n = len(u_mps2)
     xs, vs, as_ = np.empty(n), np.empty(n), np.empty(n)
     x, v, a = x_m, v_mps, a_mps2
-    for k in range(n):
-        x, v, a = x + t_s * v, v + t_s * a, a + t_s * f_per_s * (u_mps2[k] - a)
+    # the inputs as Python floats: the same double operations without numpy scalars
+    for k, u in enumerate(np.asarray(u_mps2).tolist()):
+        x, v, a = x + t_s * v, v + t_s * a, a + t_s * f_per_s * (u - a)
         xs[k], vs[k], as_[k] = x, v, a
     return xs, vs, as_
 
