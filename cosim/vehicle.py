@@ -124,8 +124,9 @@ def euler_rollout(x_m: float, v_mps: float, a_mps2: float, u_mps2: np.ndarray, t
     n = len(u_mps2)
     xs, vs, as_ = np.empty(n), np.empty(n), np.empty(n)
     x, v, a = x_m, v_mps, a_mps2
-    for k in range(n):
-        x, v, a = x + t_s * v, v + t_s * a, a + t_s * f_per_s * (u_mps2[k] - a)
+    # the inputs as Python floats: the same double operations without numpy scalars
+    for k, u in enumerate(np.asarray(u_mps2).tolist()):
+        x, v, a = x + t_s * v, v + t_s * a, a + t_s * f_per_s * (u - a)
         xs[k], vs[k], as_[k] = x, v, a
     return xs, vs, as_
 
@@ -341,10 +342,11 @@ class Plant:
         if self.ended_at_s is not None:
             return
         s = self.state
-        new = s @ self._phi_t + np.outer(self.u_mps2, self._gamma)
+        # np.outer's product of the two (1-D) vectors, without its wrapper
+        new = s @ self._phi_t + np.multiply(self.u_mps2[:, None], self._gamma[None, :])
         v_new = new[:, 1]
         neg = v_new < 0.0
-        if neg.any():
+        if np.count_nonzero(neg):
             # Reached standstill inside the step: stop at the zero crossing (speed assumed
             # linear over the step, error O(h^2 jerk)), stay stopped with zero acceleration.
             v0 = s[neg, 1]
@@ -420,16 +422,17 @@ class Plant:
     def _step_stop(self, s: np.ndarray, new: np.ndarray) -> None:
         """``"stop"``: contacts in time order; each puts its pair at rest in contact."""
         rest = self._at_rest
-        if rest.any():
+        if np.count_nonzero(rest):
             new[rest] = s[rest]  # at rest: position held, v = a = 0, the input ignored
         contact = self._in_collision
         h, L = self.step_s, self.params.length_m
         paths = None
         while True:
             end_gaps = (new[:-1, 0] - new[1:, 0] - L) if paths is None else paths.end_gaps_m()
-            rear = np.flatnonzero((end_gaps <= 0.0) & ~contact[1:]) + 1
-            if not rear.size:
+            onset = (end_gaps <= 0.0) & ~contact[1:]
+            if not np.count_nonzero(onset):
                 break
+            rear = onset.nonzero()[0] + 1
             if paths is None:
                 paths = SubStepPaths(s, new, h, L)
             th = paths.first_contact(rear)
@@ -451,8 +454,11 @@ class Plant:
             new[now, 0] = paths.rest_x_m[now]
             new[now, 1:] = 0.0
             self._at_rest |= now
+            end_gaps = None
         self.state = new
-        np.minimum(self.min_gap_m[1:], self.gaps_m(), out=self.min_gap_m[1:])
+        # without a contact ``new`` is unchanged since end_gaps (the same gaps as gaps_m())
+        gaps = self.gaps_m() if end_gaps is None else end_gaps
+        np.minimum(self.min_gap_m[1:], gaps, out=self.min_gap_m[1:])
         self.collision_time_s[1:] += contact[1:] * h
 
     def _step_end(self, s: np.ndarray, new: np.ndarray) -> None:
