@@ -454,10 +454,10 @@ class Plant:
             new[now, 0] = paths.rest_x_m[now]
             new[now, 1:] = 0.0
             self._at_rest |= now
-            end_gaps = None
         self.state = new
-        # without a contact ``new`` is unchanged since end_gaps (the same gaps as gaps_m())
-        gaps = self.gaps_m() if end_gaps is None else end_gaps
+        # without a contact in this step end_gaps are the gaps of ``new`` (those of gaps_m());
+        # after one they are the sub-step paths' and the state was changed since: recompute
+        gaps = end_gaps if paths is None else self.gaps_m()
         np.minimum(self.min_gap_m[1:], gaps, out=self.min_gap_m[1:])
         self.collision_time_s[1:] += contact[1:] * h
 
