@@ -277,18 +277,8 @@ def _belief(sender: int, source: str, age_s: float, x: np.ndarray, v: np.ndarray
     return Belief(int(sender), source, float(age_s), x, v, std, a, float(u))
 
 
-def _forward_difference(v: np.ndarray, step_s: float) -> np.ndarray:
-    """Accelerations (v[k+1] - v[k]) / step, the last one repeated."""
-    if v.dtype != np.float64:
-        a = np.empty_like(v)
-        a[:-1] = np.diff(v) / step_s
-        a[-1] = a[-2] if len(v) > 1 else 0.0
-        return a
-    return np.array(_difference_list(v.tolist(), step_s))
-
-
 def _euler_list(x0: float, v: list[float], step_s: float, n: int) -> list[float]:
-    """The forward-Euler positions x[0] = x0, x[k+1] = x0 + t_s (v[0] + ... + v[k]),
+    """The forward-Euler positions x[0] = x0, x[k+1] = x0 + (t_s v[0] + ... + t_s v[k]),
     k < n, on Python floats: the running sum is the sequential one of ``np.cumsum`` (an
     accumulation adds in index order) of the same products, then ``x0`` is added, as in
     ``x[1:] = cumsum(v[:-1] * t_s) + x0`` (bit for bit)."""
@@ -303,7 +293,8 @@ def _euler_list(x0: float, v: list[float], step_s: float, n: int) -> list[float]
 
 
 def _difference_list(v: list[float], step_s: float) -> list[float]:
-    """:func:`_forward_difference` on Python floats (the same subtractions and divisions)."""
+    """Accelerations (v[k+1] - v[k]) / step, the last one repeated (0 for a single speed),
+    on Python floats."""
     a = [(v[k + 1] - v[k]) / step_s for k in range(len(v) - 1)]
     a.append(a[-1] if a else 0.0)
     return a

@@ -149,10 +149,14 @@ def euler_positions(x0_m: float, v0_mps: float, plan_v_mps: np.ndarray,
     ndarray, shape (N,)
         x(k) = x(0) + t_s (v(0) + ... + v(k-1)), k = 1..N (m).
     """
-    v = np.empty(plan_v_mps.shape[0])
-    v[0] = v0_mps
-    v[1:] = plan_v_mps[:-1]
-    return x0_m + t_s * v.cumsum()
+    # on Python floats (once per follower tick): the running sum is the sequential one of
+    # ``np.cumsum([v0, plan_v[:-1]])``, each position ``x0 + t_s * sum`` (the same bits)
+    acc = float(v0_mps)
+    out = [x0_m + t_s * acc]
+    for v in np.asarray(plan_v_mps)[:-1].tolist():
+        acc = acc + v
+        out.append(x0_m + t_s * acc)
+    return np.array(out)
 
 
 def _hermite(x0: np.ndarray, v0: np.ndarray, x1: np.ndarray, v1: np.ndarray, h_s: float,

@@ -147,24 +147,11 @@ class SMPCController:
         u0 = min(max(float(x[self.mld.iu[0]]), prm.input_min_mps2), prm.input_max_mps2)
         _, vs, as_ = self.mld.rollout(x)
         vs = np.maximum(vs, 0.0)
-        xs = _euler_positions(float(obs.x_m), v0, vs, ts)
+        xs = euler_positions(float(obs.x_m), v0, vs, ts)
         info["slack_gap_m"] = float(x[self.mld.i_s])
         info["slack_speed_mps"] = float(x[self.mld.i_sv])
         return Command(u_mps2=u0, plan_v_mps=vs, plan_a_mps2=as_, plan_x_m=xs, eb=eb,
                        solved=True, info=info)
-
-
-def _euler_positions(x0_m: float, v0_mps: float, plan_v_mps: np.ndarray,
-                     t_s: float) -> np.ndarray:
-    """:func:`cosim.vehicle.euler_positions` on Python floats (hot path, once per tick): the
-    running sum is np.cumsum's sequential one of ``[v0, plan_v[:-1]]``, each position
-    ``x0 + t_s * sum``, as there (bit for bit)."""
-    acc = float(v0_mps)
-    out = [x0_m + t_s * acc]
-    for v in plan_v_mps[:-1].tolist():
-        acc = acc + v
-        out.append(x0_m + t_s * acc)
-    return np.array(out)
 
 
 def _check_node_solver(name: str) -> None:

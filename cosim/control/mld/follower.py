@@ -745,10 +745,6 @@ class FollowerMLD:
             gv.append(mk)
             hu[r] = inf if presolve and (ubk == 0.0 or mk == 0.0) else mk - ltl[r]
 
-    def _g0(self, theta: np.ndarray) -> float:
-        g = self._g_expr[0]
-        return float(g.ct @ theta)
-
     # ------------------------------------------------------------------------------------------
     # views of the solution and the export
     # ------------------------------------------------------------------------------------------
