@@ -514,7 +514,7 @@ class GPFitter:
         if n_start_evals:
             nevals += n_start_evals
         fb = status == _FALLBACK
-        if np.count_nonzero(fb):
+        if 1 in fb.tobytes():  # (any: a bool array's bytes are 0 and 1)
             x[fb] = x0[fb]
             seeded &= ~fb
         params = np.exp(x)
@@ -528,9 +528,8 @@ class GPFitter:
             kr *= (signal**2)[:, None, None]
         chol = cholesky_stacked(kr + (params[:, 1] ** 2)[:, None, None] * self._eye)
         jitter = np.zeros(bsize)
-        finite = np.isfinite(chol).all((1, 2))
-        if np.count_nonzero(finite) < bsize:  # only possible for pathological bounds
-            for b in np.flatnonzero(~finite):
+        if 0 in np.isfinite(chol).tobytes():  # only possible for pathological bounds
+            for b in np.flatnonzero(~np.isfinite(chol).all((1, 2))):
                 chol[b], jitter[b] = _robust_cholesky(kr[b], params[b, 1] ** 2, signal[b] ** 2)
         linv = inv_stacked(chol)
         alpha = np.matmul(np.swapaxes(linv, 1, 2), np.matmul(linv, y[:, :, None]))[:, :, 0]

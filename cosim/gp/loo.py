@@ -42,6 +42,10 @@ __all__ = ["NegLOO", "loo_objective"]
 _LOG_2PI = math.log(2.0 * math.pi)
 # ndarray.sum is this very reduction behind a Python wrapper (the same result, bit for bit)
 _sum = np.add.reduce
+_EXP_SCALE2 = np.array([-2.0, 2.0])
+_EXP_SCALE3 = np.array([-2.0, 2.0, 2.0])
+for _a in (_EXP_SCALE2, _EXP_SCALE3):
+    _a.setflags(write=False)
 
 
 def _sq_dists(t: np.ndarray) -> np.ndarray:
@@ -81,13 +85,16 @@ def _neg_loo_batch(
     """
     n = d2.shape[0]
     bsize, p = x.shape
-    t1 = d2 * (-0.5 * np.exp(-2.0 * x[:, 0]))[:, None, None]  # -D^2 / (2 gamma^2)
+    # 1 / gamma^2, noise^2 (and s^2): one exp of x times (-2, 2[, 2]), element for element the
+    # exps of -2 x_0, 2 x_1 (and 2 x_2) column by column
+    e = np.exp(x * (_EXP_SCALE3 if p == 3 else _EXP_SCALE2))
+    t1 = d2 * (-0.5 * e[:, 0])[:, None, None]  # -D^2 / (2 gamma^2)
     kr = np.exp(t1)
     if p == 3:
-        kr *= np.exp(2.0 * x[:, 2])[:, None, None]
+        kr *= e[:, 2, None, None]
     elif s2_fixed != 1.0:
         kr *= s2_fixed
-    noise2 = np.exp(2.0 * x[:, 1])
+    noise2 = e[:, 1]
     kinv = inv_stacked(kr + noise2[:, None, None] * eye)
     a = np.matmul(kinv, y3)  # (B, n, 1)
     dg = kinv.reshape(bsize, n * n)[:, :: n + 1, None]  # (B, n, 1) diag(K^-1)
@@ -214,7 +221,7 @@ def _sanitised(f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # (two parameters: the row sum as one addition of the columns, the same value up to the sign
     # of a zero, which finiteness does not see)
     finite = np.isfinite(f + (g[:, 0] + g[:, 1] if g.shape[1] == 2 else _sum(g, 1)))
-    if np.count_nonzero(finite) < finite.size:  # (a third of the cost of (~finite).any())
+    if 0 in finite.tobytes():  # any False (a bool array's bytes are 0 and 1; cheaper than .all())
         bad = ~finite
         f[bad] = np.inf
         g[bad] = 0.0

@@ -65,9 +65,9 @@ _C1 = 1e-4  # sufficient-decrease (Armijo) constant of the line search
 _C2 = 0.1  # curvature constant of the strong Wolfe conditions (< 0.5 for CG)
 _NO_BRACKET = np.array([np.inf, np.nan, np.nan])  # (a, f, dphi) of a missing high end (read-only)
 _NO_BRACKET.setflags(write=False)
-# ``if _any(mask)`` for ``if mask.any()`` on the 1-D bool masks of the CG loop, which tests a dozen
-# per round: np.count_nonzero costs a third of ndarray.any (no reduction machinery)
-_any = np.count_nonzero
+# ``if 1 in mask.tobytes()`` for ``if mask.any()`` on the 1-D bool masks of the CG loop, which tests
+# a dozen per round: a bool array's bytes are 0 and 1, and the bytes copy of a few elements and
+# a byte search cost a quarter of np.count_nonzero (its Python wrapper), a sixteenth of ndarray.any
 # row-wise reductions as direct ufunc reductions: ndarray.max(1) etc. are these very calls behind
 # a Python wrapper (the same results, bit for bit)
 _row_max = np.maximum.reduce
@@ -216,7 +216,7 @@ def minimise_batch(
     # a start that is already optimal (e.g. a warm start at steady state) needs no CG
     act = ((x0 <= lower + _BOUND_TOL) & (g0 > 0)) | ((x0 >= upper - _BOUND_TOL) & (g0 < 0))
     done = _rmax(np.abs(np.where(act, 0.0, g0))) <= options.gtol
-    if (done & np.isfinite(f0)).all():
+    if 0 not in (done & np.isfinite(f0)).tobytes():  # (all rows; see the note at the top)
         return CGResult(
             x=x0.copy(),
             f=f0.copy(),
@@ -392,7 +392,7 @@ class _CG:
     def _direction(self, mask: np.ndarray) -> None:
         """Convergence test, new search direction and first trial step for the ``mask`` rows."""
         if self.p2 and np.count_nonzero(mask) <= _FEW_ROWS:
-            self._direction_rows(np.flatnonzero(mask).tolist())
+            self._direction_rows(mask.nonzero()[0].tolist())
             return
         opts, lo, hi = self.opts, self.lower, self.upper
         x, g = self.x, self.g
@@ -400,11 +400,11 @@ class _CG:
         pg = np.where(act, 0.0, g)
         conv = mask & (_rmax(np.abs(pg)) <= opts.gtol)
         done = conv | (mask & (self.iters >= opts.max_iter))
-        if _any(done):
+        if 1 in done.tobytes():
             self.status[conv] = _CONVERGED  # the others keep MAX_ITER
             self.running &= ~done
             mask = mask ^ done  # (done is a subset of mask)
-            if not _any(mask):
+            if 1 not in mask.tobytes():
                 return
         ones = self.ones_p
         pgp = self.pg_prev
@@ -420,7 +420,7 @@ class _CG:
         amax = _max_step(x, d, lo, hi)
         # not (sufficiently) downhill, or blocked by a bound: steepest descent instead
         poor = mask & ~((dp0 < 0) & (dp0 * dp0 >= 1e-6 * pg2 * dd) & (amax > 1e-12))
-        if _any(poor):
+        if 1 in poor.tobytes():
             d = np.where(poor[:, None], -pg, d)
             dp0 = np.where(poor, -pg2, dp0)
             dd = np.where(poor, pg2, dd)
@@ -575,7 +575,7 @@ class _CG:
         x, d, lo, hi = self.x, self.d, self.lo, self.hi
         for _ in range(max_rounds):
             run = self.running
-            if not _any(run):
+            if 1 not in run.tobytes():
                 break
             a_t, dp0, f0 = self.a_t, self.dp0, self.f
             xt = np.minimum(np.maximum(x + a_t[:, None] * d, lo_b), hi_b)
@@ -587,7 +587,7 @@ class _CG:
             acc = run & armijo & ((np.abs(dpt) <= -_C2 * dp0) | ((dpt < 0) & (a_t >= self.acap)))
             pend = run ^ acc  # (acc is a subset of run)
             giveup = None
-            if _any(pend):
+            if 1 in pend.tobytes():
                 # the bracket update and the next trial step of each pending row (a few per
                 # round) in Python floats: see _ls_step
                 max_ls, lo_g = opts.max_line_search, self.lo_g
@@ -595,7 +595,7 @@ class _CG:
                 lo_l, hi_l = lo.tolist(), hi.tolist()
                 amax_l, ls_l = self.amax.tolist(), self.ls_n.tolist()
                 gv = None
-                for r in np.flatnonzero(pend).tolist():
+                for r in pend.nonzero()[0].tolist():
                     at, f_t, dp = a_l[r], ft_l[r], dpt_l[r]
                     # the trial becomes the high end, or (sufficient decrease, still
                     # descending) the new low end
@@ -613,7 +613,7 @@ class _CG:
                         gv[r] = True
                 giveup = gv
             if giveup is None:
-                if not _any(acc):
+                if 1 not in acc.tobytes():
                     continue
                 moved, fail, newdir = acc, None, None
                 x_new, f_new, g_new = xt, ft, gt
@@ -627,9 +627,9 @@ class _CG:
                 x_new = np.where(acc[:, None], xt, x_lo)
                 f_new = np.where(acc, ft, f1)
                 g_new = np.where(acc[:, None], gt, self.lo_g)
-            n_moved = _any(moved)
+            n_moved = np.count_nonzero(moved)
             if n_moved and self.p2 and n_moved <= _FEW_ROWS:
-                moved = self._accept_rows(np.flatnonzero(moved).tolist(), moved, x_new, f_new,
+                moved = self._accept_rows(moved.nonzero()[0].tolist(), moved, x_new, f_new,
                                           g_new, acc)  # fmt: skip
                 newdir = moved if newdir is None else newdir | moved
             elif n_moved:
@@ -647,15 +647,15 @@ class _CG:
                 np.copyto(self.pg_prev, self.pg, where=m1)
                 np.copyto(self.act_prev, self.act, where=m1)
                 np.copyto(self.force_sd, ~acc, where=moved)  # not a Wolfe step: restart
-                if _any(flat):
+                if 1 in flat.tobytes():
                     self.status[flat] = _CONVERGED
                     self.running &= ~flat
                     moved = moved & ~flat
                 newdir = moved if newdir is None else newdir | moved
-            if fail is not None and _any(fail):
+            if fail is not None and 1 in fail.tobytes():
                 stalled = fail & self.sd  # even steepest descent finds no measurable decrease
                 self.status[stalled] = _STALLED
                 self.running &= ~stalled
                 self.force_sd |= fail
-            if newdir is not None and _any(newdir):
+            if newdir is not None and 1 in newdir.tobytes():
                 self._direction(newdir)
