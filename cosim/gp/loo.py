@@ -194,20 +194,33 @@ class NegLOO:
         """Objective to *minimise* (-L, nats) and its gradient at ``x`` (B, p), sanitised.
 
         ``x`` holds the log-parameters ``(log gamma, log noise[, log s])`` per row. ``rows``
-        (bool mask) restricts the work to those rows on large batches; the others get
-        ``f = inf``, ``g = 0`` (the caller ignores them). A row whose value or gradient is not
+        (bool mask) restricts the work to those rows when it is a single row or a minority of a
+        large batch; the others get ``f = inf``, ``g = 0`` (the caller ignores them). Every
+        row's values depend on that row alone (stacked per-matrix linear algebra, row-wise
+        reductions), so restricting changes no bit. A row whose value or gradient is not
         finite gets ``f = inf`` (worse than anything) and ``g = 0``.
         """
-        if rows is not None and rows.size > 64 and 2 * rows.sum() < rows.size:
-            idx = np.flatnonzero(rows)
-            fi, gi = _neg_loo_batch(self.d2, self.y3[idx], x[idx], self.s2_fixed, self.eye)
-            f = np.full(rows.size, np.inf)
-            g = np.zeros(x.shape)
-            f[idx] = fi
-            g[idx] = gi
-        else:
-            f, g = _neg_loo_batch(self.d2, self.y3, x, self.s2_fixed, self.eye)
-        return _sanitised(f, g)
+        d2, y3, s2, eye = self.d2, self.y3, self.s2_fixed, self.eye
+        if rows is not None and rows.size > 1:
+            idx = rows.nonzero()[0]
+            if idx.size == 1:
+                # one row (common at the end of a CG): its slice, sanitised, into full arrays
+                i = int(idx[0])
+                j = i + 1
+                fi, gi = _sanitised(*_neg_loo_batch(d2, y3[i:j], x[i:j], s2, eye))
+                f = np.full(rows.size, np.inf)
+                g = np.zeros(x.shape)
+                f[i] = fi[0]
+                g[i] = gi[0]
+                return f, g
+            if rows.size > 64 and 2 * idx.size < rows.size:
+                fi, gi = _neg_loo_batch(d2, y3[idx], x[idx], s2, eye)
+                f = np.full(rows.size, np.inf)
+                g = np.zeros(x.shape)
+                f[idx] = fi
+                g[idx] = gi
+                return _sanitised(f, g)
+        return _sanitised(*_neg_loo_batch(d2, y3, x, s2, eye))
 
     def stacked(self, xa: np.ndarray, xb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The objective at two points per row in one call: rows of ``xa``, then rows of ``xb``."""

@@ -61,6 +61,7 @@ _NOT_FINITE = int(CGStatus.NOT_FINITE)
 
 _BOUND_TOL = 1e-10  # a variable this close to a bound counts as on it
 _FEW_ROWS = 4  # accepted steps and new directions of at most this many rows: row by row
+_FEW_RUN = 2  # rounds in which at most this many rows run: row by row (_CG._round_rows)
 _C1 = 1e-4  # sufficient-decrease (Armijo) constant of the line search
 _C2 = 0.1  # curvature constant of the strong Wolfe conditions (< 0.5 for CG)
 _NO_BRACKET = np.array([np.inf, np.nan, np.nan])  # (a, f, dphi) of a missing high end (read-only)
@@ -333,8 +334,9 @@ class _CG:
     operations one for one: the bracket update and next trial step of the rows whose trial was
     not accepted (a few per round, :func:`_ls_step`), and, for two variables, the update after
     accepted steps and the new direction of at most ``_FEW_ROWS`` rows (:meth:`_accept_rows`,
-    :meth:`_direction_rows`); on batches of ~10 rows that is cheaper than some dozens of numpy
-    calls on tiny arrays each.
+    :meth:`_direction_rows`), and whole rounds in which at most ``_FEW_RUN`` rows still run
+    (:meth:`_round_rows`: the objective is then asked for those rows only); on batches of ~10
+    rows that is cheaper than some dozens of numpy calls on tiny arrays each.
 
     Bounds: a variable on a bound whose gradient points outwards is frozen (projected gradient)
     and the step is capped where the first free variable reaches its bound.
@@ -531,35 +533,15 @@ class _CG:
         test, the CG memory) operation for operation; returns ``moved`` without the rows that
         converged by the ``ftol`` test.
         """
-        ftol = self.opts.ftol
         x, f, g = self.x, self.f, self.g
         xo_l, fo_l, go_l = x.tolist(), f.tolist(), g.tolist()
         xn_l, fn_l, gn_l = x_new.tolist(), f_new.tolist(), g_new.tolist()
         acc_l = acc.tolist()
         flat = []
         for r in rows:
-            xo0, xo1 = xo_l[r]
-            xn0, xn1 = xn_l[r]
-            go0, go1 = go_l[r]
-            gn0, gn1 = gn_l[r]
-            s0, s1 = xn0 - xo0, xn1 - xo1
-            sy = _dot2(s0 * (gn0 - go0), s1 * (gn1 - go1))
-            if sy > 0:
-                bb = _dot2(s0 * s0, s1 * s1) / sy
-                bb = bb if bb > 1e-6 or bb != bb else 1e-6
-                self.bb[r] = bb if bb < 1e3 or bb != bb else 1e3
-            fn = fn_l[r]
-            u = abs(fn)
-            if fo_l[r] - fn <= ftol * (1.0 if 1.0 > u else u):
+            if self._accept_row(r, *xo_l[r], fo_l[r], *go_l[r], *xn_l[r], fn_l[r], *gn_l[r],
+                                acc_l[r]):  # fmt: skip
                 flat.append(r)
-            x[r] = (xn0, xn1)
-            f[r] = fn
-            g[r] = (gn0, gn1)
-            self.iters[r] += 1
-            self.d_prev[r] = self.d[r]
-            self.pg_prev[r] = self.pg[r]
-            self.act_prev[r] = self.act[r]
-            self.force_sd[r] = not acc_l[r]  # not a Wolfe step: restart
         if flat:
             self.status[flat] = _CONVERGED
             self.running[flat] = False
@@ -567,15 +549,142 @@ class _CG:
             moved[flat] = False
         return moved
 
+    def _accept_row(
+        self,
+        r: int,
+        xo0: float,
+        xo1: float,
+        fo: float,
+        go0: float,
+        go1: float,
+        xn0: float,
+        xn1: float,
+        fn: float,
+        gn0: float,
+        gn1: float,
+        wolfe: bool,
+    ) -> bool:
+        """The accepted step of row ``r`` (two variables) from ``xo, fo, go`` to ``xn, fn, gn``.
+
+        Updates the row's point, value, gradient, Barzilai-Borwein curvature, iteration count
+        and CG memory; returns whether it converged by the ``ftol`` test (the caller marks it).
+        """
+        s0, s1 = xn0 - xo0, xn1 - xo1
+        sy = _dot2(s0 * (gn0 - go0), s1 * (gn1 - go1))
+        if sy > 0:
+            bb = _dot2(s0 * s0, s1 * s1) / sy
+            bb = bb if bb > 1e-6 or bb != bb else 1e-6
+            self.bb[r] = bb if bb < 1e3 or bb != bb else 1e3
+        u = abs(fn)
+        self.x[r] = (xn0, xn1)
+        self.f[r] = fn
+        self.g[r] = (gn0, gn1)
+        self.iters[r] += 1
+        self.d_prev[r] = self.d[r]
+        self.pg_prev[r] = self.pg[r]
+        self.act_prev[r] = self.act[r]
+        self.force_sd[r] = not wolfe  # not a Wolfe step: restart
+        return fo - fn <= self.opts.ftol * (1.0 if 1.0 > u else u)
+
+    def _round_rows(self, rows: list[int]) -> None:
+        """One round of :meth:`run` when only the ``rows`` run (at most ``_FEW_RUN``, p = 2).
+
+        The batch round's operations for these rows one for one, in Python floats (see
+        :func:`_ls_step` for the float semantics): the trial point, one objective call (for the
+        ``running`` rows only), the Wolfe tests, the line-search step of a pending row, the
+        accepted step (:meth:`_accept_row`), a failed line search and the new directions
+        (:meth:`_direction_rows`). Rows are independent, so taking them one by one changes
+        nothing.
+        """
+        run = self.running
+        x, d, a_t = self.x, self.d, self.a_t
+        lo0, lo1 = self.lower_l
+        hi0, hi1 = self.upper_l
+        xt = x.copy()  # (the rows that do not run keep their points: the callback ignores them)
+        trial = []
+        for r in rows:
+            xo0, xo1 = x[r].tolist()
+            d0, d1 = d[r].tolist()
+            a = a_t.item(r)
+            t0 = xo0 + a * d0
+            t0 = t0 if t0 > lo0 or t0 != t0 else lo0
+            t0 = t0 if t0 < hi0 or t0 != t0 else hi0
+            t1 = xo1 + a * d1
+            t1 = t1 if t1 > lo1 or t1 != t1 else lo1
+            t1 = t1 if t1 < hi1 or t1 != t1 else hi1
+            xt[r] = (t0, t1)
+            trial.append((r, xo0, xo1, d0, d1, a, t0, t1))
+        ft, gt = self.fun(xt, run)
+        self.nevals += run
+        self.ls_n += 1
+        newdir = []
+        max_ls, lo, hi, lo_g = self.opts.max_line_search, self.lo, self.hi, self.lo_g
+        for r, xo0, xo1, d0, d1, a, t0, t1 in trial:
+            f_t = ft.item(r)
+            gt0, gt1 = gt[r].tolist()
+            dpt = _dot2(gt0 * d0, gt1 * d1)
+            dp0 = self.dp0.item(r)
+            fo = self.f.item(r)
+            armijo = f_t <= fo + _C1 * a * dp0 + self.eps_f.item(r)  # False for inf
+            if armijo and (abs(dpt) <= -_C2 * dp0 or (dpt < 0 and a >= self.acap.item(r))):
+                xn0, xn1, fn, gn0, gn1, wolfe = t0, t1, f_t, gt0, gt1, True
+            else:
+                up = not armijo or dpt > 0.0
+                a_new, give = _ls_step(a, f_t, dpt, lo[r].tolist(), hi[r].tolist(), up,
+                                       self.amax.item(r))  # fmt: skip
+                if up:
+                    hi[r] = (a, f_t, dpt)
+                else:
+                    lo[r] = (a, f_t, dpt)
+                    lo_g[r] = gt[r]
+                a_t[r] = a_new
+                if not (give or self.ls_n.item(r) >= max_ls):
+                    continue
+                a1, fn, _ = lo[r].tolist()
+                if not a1 > 0:  # the line search failed
+                    sd = self.sd.item(r)
+                    if sd:  # even steepest descent finds no measurable decrease
+                        self.status[r] = _STALLED
+                        run[r] = False
+                    self.force_sd[r] = True
+                    if not sd:
+                        newdir.append(r)
+                    continue
+                # the best point found, the low end
+                xn0 = xo0 + a1 * d0
+                xn0 = xn0 if xn0 > lo0 or xn0 != xn0 else lo0
+                xn0 = xn0 if xn0 < hi0 or xn0 != xn0 else hi0
+                xn1 = xo1 + a1 * d1
+                xn1 = xn1 if xn1 > lo1 or xn1 != xn1 else lo1
+                xn1 = xn1 if xn1 < hi1 or xn1 != xn1 else hi1
+                gn0, gn1 = lo_g[r].tolist()
+                wolfe = False
+            go0, go1 = self.g[r].tolist()
+            if self._accept_row(r, xo0, xo1, fo, go0, go1, xn0, xn1, fn, gn0, gn1, wolfe):
+                self.status[r] = _CONVERGED
+                run[r] = False
+            else:
+                newdir.append(r)
+        if newdir:
+            self._direction_rows(newdir)
+
     def run(self) -> None:
         opts, fun = self.opts, self.fun
         lo_b, hi_b = self.lower, self.upper
         self._direction(self.running.copy())
         max_rounds = (opts.max_iter + 2) * (opts.max_line_search + 1)
         x, d, lo, hi = self.x, self.d, self.lo, self.hi
+        p2 = self.p2
         for _ in range(max_rounds):
             run = self.running
-            if 1 not in run.tobytes():
+            if p2:
+                rows = run.nonzero()[0]
+                if rows.size <= _FEW_RUN:
+                    if not rows.size:
+                        break
+                    self._round_rows(rows.tolist())
+                    continue
+            elif 1 not in run.tobytes():
                 break
             a_t, dp0, f0 = self.a_t, self.dp0, self.f
             xt = np.minimum(np.maximum(x + a_t[:, None] * d, lo_b), hi_b)
