@@ -63,6 +63,7 @@ __all__ = ["FitStatus", "GPBatchFit", "GPFitOptions", "GPFitter", "fit_gp", "fit
 
 # the optimiser's status codes are FitStatus codes (tests/test_gp.py checks that they agree)
 _FALLBACK = int(CGStatus.NOT_FINITE)
+_FIT_STATUS = tuple(FitStatus(c) for c in range(max(FitStatus) + 1))  # by code (GPBatchFit.model)
 
 
 # --------------------------------------------------------------------------------------------
@@ -289,12 +290,13 @@ class GPBatchFit:
         """The row-``b`` model, built from precomputed factors (no linear algebra)."""
         b = int(b)
         a_s2, l_s2, k, w, e0 = self._consts
-        c0, c1 = self._coef[b]
+        c0, c1 = self._coef[b].tolist()
+        params = self.params
         return GPModel._trusted(
-            self.times_s, self.speeds_mps[b], float(self.params[b, 0]),
-            float(self.params[b, 1]), float(self.signal_mps[b]), self.mean, (float(c0), float(c1)),
-            self._alpha[b], self._linv[b], FitStatus(int(self.status[b])),
-            int(self.iterations[b]), float(self._jitter[b]), a_s2[b], l_s2[b], k[b], w[b], e0[b],
+            self.times_s, self.speeds_mps[b], params.item(b, 0), params.item(b, 1),
+            self.signal_mps.item(b), self.mean, (c0, c1), self._alpha[b], self._linv[b],
+            _FIT_STATUS[self.status.item(b)], self.iterations.item(b), self._jitter.item(b),
+            a_s2[b], l_s2[b], k.item(b), w[b], e0.item(b),
         )  # fmt: skip
 
     def models(self) -> list[GPModel]:

@@ -55,6 +55,8 @@ MeanKind = Literal["zero", "centred", "linear"]
 
 _MEANS: tuple[str, ...] = ("zero", "centred", "linear")
 _SQRT_HALF_PI = math.sqrt(0.5 * math.pi)
+# ndarray.sum is this very reduction behind a Python wrapper (the same result, bit for bit)
+_sum = np.add.reduce
 
 
 class FitStatus(IntEnum):
@@ -369,7 +371,7 @@ class GPModel:
         c0, c1 = self._coef
         mu = e @ self._alpha_s2 + (c0 if c1 == 0.0 else c0 + c1 * q)
         v = e @ self._linvt_s2  # L^-1 k(t, t*), row per query
-        var = self._s2 - (v * v).sum(1)
+        var = self._s2 - _sum(v * v, 1)
         return mu, np.sqrt(np.maximum(var, 0.0))
 
     def mean_speed(self, times_s: Any) -> np.ndarray:
@@ -441,7 +443,12 @@ class GPModel:
             raise ValueError(f"times_s must be a 1-D array of at least 1 time, got shape {q.shape}")
         u = (q[:, None] - self._times_s) * self._inv_sqrt2_gamma
         mu, std = self._mean_std(q, u)
-        return mu, std, float(self._position(float(x0_m), q[:1], u[:1])[0])
+        # _position at the first time in Python floats (the same double operations), but for
+        # the (1, n) @ (n,) product, kept in that shape (BLAS's rounding depends on it)
+        q0 = q.item(0)
+        c0, c1 = self._coef
+        drift = q0 * c0 if c1 == 0.0 else q0 * (c0 + 0.5 * c1 * q0)
+        return mu, std, (float(x0_m) - self._erf0) + drift + (erf(u[:1]) @ self._w_int).item(0)
 
     def predict(self, times_s: Any) -> tuple[np.ndarray, np.ndarray]:
         """Latent (noise-free) predictive mean and standard deviation of the speed.
