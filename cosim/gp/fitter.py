@@ -428,13 +428,13 @@ class GPFitter:
         # row alone (bit for bit, whatever else is in the batch)
         prods = y[:, iu] * y[:, ju]
         grid_m, grid_c = self._grid_m, self._grid_c
-        best = np.empty(prods.shape[0], dtype=np.intp)
-        vals = np.empty(grid_c.shape)  # one buffer for every row's approximate LOO values
+        # every row's approximate LOO values, one row's product at a time, then the constant
+        # added and the first best point taken for all rows at once (elementwise and row-wise)
+        vals = np.empty((prods.shape[0], grid_c.size))
         for b in range(prods.shape[0]):
-            np.matmul(prods[b], grid_m, out=vals)
-            np.add(vals, grid_c, out=vals)
-            best[b] = vals.argmax()
-        return self._grid_x[best]
+            np.matmul(prods[b], grid_m, out=vals[b])
+        np.add(vals, grid_c, out=vals)
+        return self._grid_x[vals.argmax(1)]
 
     def fit_batch(self, speeds_mps: Any, init_params: Any = None) -> GPBatchFit:
         """Fit one GP per row of ``speeds_mps``, vectorised over the rows.
