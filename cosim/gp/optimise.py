@@ -362,10 +362,9 @@ class _CG:
             np.asarray(lower, float).tolist(),
             np.asarray(upper, float).tolist(),
         )
-        self.lo_tol_l = (lower + _BOUND_TOL).tolist()
-        self.hi_tol_l = (upper - _BOUND_TOL).tolist()
         self.lo_tol = lower + _BOUND_TOL  # a variable this close to a bound is on it
         self.hi_tol = upper - _BOUND_TOL
+        self.lo_tol_l, self.hi_tol_l = self.lo_tol.tolist(), self.hi_tol.tolist()
         bsize, p = x0.shape
         self.x = x0.copy()
         self.f, self.g = f.copy(), g.copy()
@@ -373,23 +372,23 @@ class _CG:
         self.iters = np.zeros(bsize, dtype=np.int64)
         self.running = np.isfinite(f)
         self.status = np.where(self.running, _MAX_ITER, _NOT_FINITE).astype(np.int8)
-        zeros_p = np.zeros((bsize, p))
-        # search direction, projected gradient, frozen set, and the CG memory of them
-        self.d, self.pg, self.act = zeros_p.copy(), zeros_p.copy(), np.zeros((bsize, p), bool)
-        self.d_prev, self.pg_prev = zeros_p.copy(), zeros_p.copy()
-        self.act_prev = np.zeros((bsize, p), dtype=bool)
-        self.dp0 = -np.ones(bsize)
-        self.amax = np.full(bsize, np.inf)
-        self.acap = np.full(bsize, np.inf)  # a trial this long is on the bound
-        self.bb = np.full(bsize, float(opts.first_step))
-        self.force_sd = np.ones(bsize, dtype=bool)
-        self.sd = np.ones(bsize, dtype=bool)
-        self.eps_f = np.zeros(bsize)
-        # line search: bracket ends (a, f, dphi) as columns, low end's gradient, trial step
-        self.lo = np.zeros((bsize, 3))
-        self.hi = np.zeros((bsize, 3))
-        self.lo_g = zeros_p.copy()
-        self.a_t = np.zeros(bsize)
+        # the internal state in a few blocks (allocations cost more than their few elements),
+        # each array a separate contiguous row of its block:
+        # search direction, projected gradient, the CG memory of them, the low end's gradient
+        self.d, self.pg, self.d_prev, self.pg_prev, self.lo_g = np.zeros((5, bsize, p))
+        # frozen set and its CG memory
+        self.act, self.act_prev = np.zeros((2, bsize, p), dtype=bool)
+        # directional derivative at 0, longest step, a trial this long is on the bound,
+        # inverse curvature, the Armijo slack, trial step
+        vec = np.empty((6, bsize))
+        vec[0] = -1.0
+        vec[1:3] = np.inf
+        vec[3] = float(opts.first_step)
+        vec[4:] = 0.0
+        self.dp0, self.amax, self.acap, self.bb, self.eps_f, self.a_t = vec
+        self.force_sd, self.sd = np.ones((2, bsize), dtype=bool)
+        # line search: bracket ends (a, f, dphi) as columns, and the trial count
+        self.lo, self.hi = np.zeros((2, bsize, 3))
         self.ls_n = np.zeros(bsize, dtype=np.int64)
 
     def _direction(self, mask: np.ndarray) -> None:
