@@ -468,7 +468,7 @@ class GPFitter:
             init = _as_float_array(init_params, "init_params")
             if init.shape != (v.shape[0], p):
                 raise ValueError(f"init_params must have shape {(v.shape[0], p)}, got {init.shape}")
-            if not (init > 0).all():
+            if 0 in (init > 0).tobytes():  # (not all positive)
                 raise ValueError("init_params must be positive")
         with np.errstate(all="ignore"):
             return self._fit(v, init)

@@ -97,7 +97,7 @@ def _as_float_array(value: Any, name: str) -> np.ndarray:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be an array of floats") from None
-    if not np.isfinite(arr).all():
+    if 0 in np.isfinite(arr).tobytes():  # (not all: a bool array's bytes are 0 and 1)
         raise ValueError(f"{name} must contain only finite values")
     return arr
 
