@@ -367,12 +367,18 @@ class GPModel:
 
     # predictions --------------------------------------------------------------------------
     def _mean_std(self, q: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        e = np.exp(-(u * u))  # k(t*, t_i) / s^2
+        # (the same operations as written out, some in place: fewer temporaries)
+        e = u * u
+        np.negative(e, out=e)
+        np.exp(e, out=e)  # k(t*, t_i) / s^2
         c0, c1 = self._coef
-        mu = e @ self._alpha_s2 + (c0 if c1 == 0.0 else c0 + c1 * q)
+        mu = e @ self._alpha_s2
+        mu += c0 if c1 == 0.0 else c0 + c1 * q
         v = e @ self._linvt_s2  # L^-1 k(t, t*), row per query
-        var = self._s2 - _sum(v * v, 1)
-        return mu, np.sqrt(np.maximum(var, 0.0))
+        np.multiply(v, v, out=v)
+        var = self._s2 - _sum(v, 1)
+        np.maximum(var, 0.0, out=var)
+        return mu, np.sqrt(var, out=var)
 
     def mean_speed(self, times_s: Any) -> np.ndarray:
         """Latent predictive mean speed at 1-D query times, without the std (hot path).
@@ -401,10 +407,15 @@ class GPModel:
         q = np.asarray(times_s, dtype=float)
         if q.ndim != 1:
             raise ValueError(f"times_s must be a 1-D array, got shape {q.shape}")
-        u = (q[:, None] - self._times_s) * self._inv_sqrt2_gamma
-        e = np.exp(-(u * u))
+        u = q[:, None] - self._times_s
+        u *= self._inv_sqrt2_gamma
+        np.multiply(u, u, out=u)
+        np.negative(u, out=u)
+        np.exp(u, out=u)  # (the same operations as written out, in place)
         c0, c1 = self._coef
-        return e @ self._alpha_s2 + (c0 if c1 == 0.0 else c0 + c1 * q)
+        mu = u @ self._alpha_s2
+        mu += c0 if c1 == 0.0 else c0 + c1 * q
+        return mu
 
     def speed_and_start(self, times_s: Any, x0_m: float) -> tuple[np.ndarray, np.ndarray, float]:
         """Mean and std of the speed at 1-D query times and the position at the first (hot path).
