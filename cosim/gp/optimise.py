@@ -61,7 +61,7 @@ _NOT_FINITE = int(CGStatus.NOT_FINITE)
 
 _BOUND_TOL = 1e-10  # a variable this close to a bound counts as on it
 _FEW_ROWS = 16  # accepted steps and new directions of at most this many rows: row by row
-_FEW_RUN = 2  # rounds in which at most this many rows run: row by row (_CG._round_rows)
+_FEW_RUN = 4  # rounds in which at most this many rows run: row by row (_CG._round_rows)
 _C1 = 1e-4  # sufficient-decrease (Armijo) constant of the line search
 _C2 = 0.1  # curvature constant of the strong Wolfe conditions (< 0.5 for CG)
 _NO_BRACKET = np.array([np.inf, np.nan, np.nan])  # (a, f, dphi) of a missing high end (read-only)
