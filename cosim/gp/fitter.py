@@ -63,6 +63,7 @@ __all__ = ["FitStatus", "GPBatchFit", "GPFitOptions", "GPFitter", "fit_gp", "fit
 
 # the optimiser's status codes are FitStatus codes (tests/test_gp.py checks that they agree)
 _FALLBACK = int(CGStatus.NOT_FINITE)
+_FIT_STATUS = tuple(FitStatus(c) for c in range(max(FitStatus) + 1))  # by code (GPBatchFit.model)
 
 
 # --------------------------------------------------------------------------------------------
@@ -289,12 +290,13 @@ class GPBatchFit:
         """The row-``b`` model, built from precomputed factors (no linear algebra)."""
         b = int(b)
         a_s2, l_s2, k, w, e0 = self._consts
-        c0, c1 = self._coef[b]
+        c0, c1 = self._coef[b].tolist()
+        params = self.params
         return GPModel._trusted(
-            self.times_s, self.speeds_mps[b], float(self.params[b, 0]),
-            float(self.params[b, 1]), float(self.signal_mps[b]), self.mean, (float(c0), float(c1)),
-            self._alpha[b], self._linv[b], FitStatus(int(self.status[b])),
-            int(self.iterations[b]), float(self._jitter[b]), a_s2[b], l_s2[b], k[b], w[b], e0[b],
+            self.times_s, self.speeds_mps[b], params.item(b, 0), params.item(b, 1),
+            self.signal_mps.item(b), self.mean, (c0, c1), self._alpha[b], self._linv[b],
+            _FIT_STATUS[self.status.item(b)], self.iterations.item(b), self._jitter.item(b),
+            a_s2[b], l_s2[b], k.item(b), w[b], e0.item(b),
         )  # fmt: skip
 
     def models(self) -> list[GPModel]:
@@ -426,13 +428,13 @@ class GPFitter:
         # row alone (bit for bit, whatever else is in the batch)
         prods = y[:, iu] * y[:, ju]
         grid_m, grid_c = self._grid_m, self._grid_c
-        best = np.empty(prods.shape[0], dtype=np.intp)
-        vals = np.empty(grid_c.shape)  # one buffer for every row's approximate LOO values
+        # every row's approximate LOO values, one row's product at a time, then the constant
+        # added and the first best point taken for all rows at once (elementwise and row-wise)
+        vals = np.empty((prods.shape[0], grid_c.size))
         for b in range(prods.shape[0]):
-            np.matmul(prods[b], grid_m, out=vals)
-            np.add(vals, grid_c, out=vals)
-            best[b] = vals.argmax()
-        return self._grid_x[best]
+            np.matmul(prods[b], grid_m, out=vals[b])
+        np.add(vals, grid_c, out=vals)
+        return self._grid_x[vals.argmax(1)]
 
     def fit_batch(self, speeds_mps: Any, init_params: Any = None) -> GPBatchFit:
         """Fit one GP per row of ``speeds_mps``, vectorised over the rows.
@@ -466,7 +468,7 @@ class GPFitter:
             init = _as_float_array(init_params, "init_params")
             if init.shape != (v.shape[0], p):
                 raise ValueError(f"init_params must have shape {(v.shape[0], p)}, got {init.shape}")
-            if not (init > 0).all():
+            if 0 in (init > 0).tobytes():  # (not all positive)
                 raise ValueError("init_params must be positive")
         with np.errstate(all="ignore"):
             return self._fit(v, init)
@@ -514,7 +516,7 @@ class GPFitter:
         if n_start_evals:
             nevals += n_start_evals
         fb = status == _FALLBACK
-        if np.count_nonzero(fb):
+        if 1 in fb.tobytes():  # (any: a bool array's bytes are 0 and 1)
             x[fb] = x0[fb]
             seeded &= ~fb
         params = np.exp(x)
@@ -528,9 +530,8 @@ class GPFitter:
             kr *= (signal**2)[:, None, None]
         chol = cholesky_stacked(kr + (params[:, 1] ** 2)[:, None, None] * self._eye)
         jitter = np.zeros(bsize)
-        finite = np.isfinite(chol).all((1, 2))
-        if np.count_nonzero(finite) < bsize:  # only possible for pathological bounds
-            for b in np.flatnonzero(~finite):
+        if 0 in np.isfinite(chol).tobytes():  # only possible for pathological bounds
+            for b in np.flatnonzero(~np.isfinite(chol).all((1, 2))):
                 chol[b], jitter[b] = _robust_cholesky(kr[b], params[b, 1] ** 2, signal[b] ** 2)
         linv = inv_stacked(chol)
         alpha = np.matmul(np.swapaxes(linv, 1, 2), np.matmul(linv, y[:, :, None]))[:, :, 0]

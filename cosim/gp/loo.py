@@ -42,6 +42,10 @@ __all__ = ["NegLOO", "loo_objective"]
 _LOG_2PI = math.log(2.0 * math.pi)
 # ndarray.sum is this very reduction behind a Python wrapper (the same result, bit for bit)
 _sum = np.add.reduce
+_EXP_SCALE2 = np.array([-2.0, 2.0])
+_EXP_SCALE3 = np.array([-2.0, 2.0, 2.0])
+for _a in (_EXP_SCALE2, _EXP_SCALE3):
+    _a.setflags(write=False)
 
 
 def _sq_dists(t: np.ndarray) -> np.ndarray:
@@ -81,13 +85,16 @@ def _neg_loo_batch(
     """
     n = d2.shape[0]
     bsize, p = x.shape
-    t1 = d2 * (-0.5 * np.exp(-2.0 * x[:, 0]))[:, None, None]  # -D^2 / (2 gamma^2)
+    # 1 / gamma^2, noise^2 (and s^2): one exp of x times (-2, 2[, 2]), element for element the
+    # exps of -2 x_0, 2 x_1 (and 2 x_2) column by column
+    e = np.exp(x * (_EXP_SCALE3 if p == 3 else _EXP_SCALE2))
+    t1 = d2 * (-0.5 * e[:, 0])[:, None, None]  # -D^2 / (2 gamma^2)
     kr = np.exp(t1)
     if p == 3:
-        kr *= np.exp(2.0 * x[:, 2])[:, None, None]
+        kr *= e[:, 2, None, None]
     elif s2_fixed != 1.0:
         kr *= s2_fixed
-    noise2 = np.exp(2.0 * x[:, 1])
+    noise2 = e[:, 1]
     kinv = inv_stacked(kr + noise2[:, None, None] * eye)
     a = np.matmul(kinv, y3)  # (B, n, 1)
     dg = kinv.reshape(bsize, n * n)[:, :: n + 1, None]  # (B, n, 1) diag(K^-1)
@@ -187,20 +194,33 @@ class NegLOO:
         """Objective to *minimise* (-L, nats) and its gradient at ``x`` (B, p), sanitised.
 
         ``x`` holds the log-parameters ``(log gamma, log noise[, log s])`` per row. ``rows``
-        (bool mask) restricts the work to those rows on large batches; the others get
-        ``f = inf``, ``g = 0`` (the caller ignores them). A row whose value or gradient is not
+        (bool mask) restricts the work to those rows when it is a single row or a minority of a
+        large batch; the others get ``f = inf``, ``g = 0`` (the caller ignores them). Every
+        row's values depend on that row alone (stacked per-matrix linear algebra, row-wise
+        reductions), so restricting changes no bit. A row whose value or gradient is not
         finite gets ``f = inf`` (worse than anything) and ``g = 0``.
         """
-        if rows is not None and rows.size > 64 and 2 * rows.sum() < rows.size:
-            idx = np.flatnonzero(rows)
-            fi, gi = _neg_loo_batch(self.d2, self.y3[idx], x[idx], self.s2_fixed, self.eye)
-            f = np.full(rows.size, np.inf)
-            g = np.zeros(x.shape)
-            f[idx] = fi
-            g[idx] = gi
-        else:
-            f, g = _neg_loo_batch(self.d2, self.y3, x, self.s2_fixed, self.eye)
-        return _sanitised(f, g)
+        d2, y3, s2, eye = self.d2, self.y3, self.s2_fixed, self.eye
+        if rows is not None and rows.size > 1:
+            idx = rows.nonzero()[0]
+            if idx.size == 1:
+                # one row (common at the end of a CG): its slice, sanitised, into full arrays
+                i = int(idx[0])
+                j = i + 1
+                fi, gi = _sanitised(*_neg_loo_batch(d2, y3[i:j], x[i:j], s2, eye))
+                f = np.full(rows.size, np.inf)
+                g = np.zeros(x.shape)
+                f[i] = fi[0]
+                g[i] = gi[0]
+                return f, g
+            if rows.size > 64 and 2 * idx.size < rows.size:
+                fi, gi = _neg_loo_batch(d2, y3[idx], x[idx], s2, eye)
+                f = np.full(rows.size, np.inf)
+                g = np.zeros(x.shape)
+                f[idx] = fi
+                g[idx] = gi
+                return _sanitised(f, g)
+        return _sanitised(*_neg_loo_batch(d2, y3, x, s2, eye))
 
     def stacked(self, xa: np.ndarray, xb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The objective at two points per row in one call: rows of ``xa``, then rows of ``xb``."""
@@ -214,7 +234,7 @@ def _sanitised(f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # (two parameters: the row sum as one addition of the columns, the same value up to the sign
     # of a zero, which finiteness does not see)
     finite = np.isfinite(f + (g[:, 0] + g[:, 1] if g.shape[1] == 2 else _sum(g, 1)))
-    if np.count_nonzero(finite) < finite.size:  # (a third of the cost of (~finite).any())
+    if 0 in finite.tobytes():  # any False (a bool array's bytes are 0 and 1; cheaper than .all())
         bad = ~finite
         f[bad] = np.inf
         g[bad] = 0.0

@@ -55,6 +55,8 @@ MeanKind = Literal["zero", "centred", "linear"]
 
 _MEANS: tuple[str, ...] = ("zero", "centred", "linear")
 _SQRT_HALF_PI = math.sqrt(0.5 * math.pi)
+# ndarray.sum is this very reduction behind a Python wrapper (the same result, bit for bit)
+_sum = np.add.reduce
 
 
 class FitStatus(IntEnum):
@@ -95,7 +97,7 @@ def _as_float_array(value: Any, name: str) -> np.ndarray:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be an array of floats") from None
-    if not np.isfinite(arr).all():
+    if 0 in np.isfinite(arr).tobytes():  # (not all: a bool array's bytes are 0 and 1)
         raise ValueError(f"{name} must contain only finite values")
     return arr
 
@@ -365,12 +367,18 @@ class GPModel:
 
     # predictions --------------------------------------------------------------------------
     def _mean_std(self, q: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        e = np.exp(-(u * u))  # k(t*, t_i) / s^2
+        # (the same operations as written out, some in place: fewer temporaries)
+        e = u * u
+        np.negative(e, out=e)
+        np.exp(e, out=e)  # k(t*, t_i) / s^2
         c0, c1 = self._coef
-        mu = e @ self._alpha_s2 + (c0 if c1 == 0.0 else c0 + c1 * q)
+        mu = e @ self._alpha_s2
+        mu += c0 if c1 == 0.0 else c0 + c1 * q
         v = e @ self._linvt_s2  # L^-1 k(t, t*), row per query
-        var = self._s2 - (v * v).sum(1)
-        return mu, np.sqrt(np.maximum(var, 0.0))
+        np.multiply(v, v, out=v)
+        var = self._s2 - _sum(v, 1)
+        np.maximum(var, 0.0, out=var)
+        return mu, np.sqrt(var, out=var)
 
     def mean_speed(self, times_s: Any) -> np.ndarray:
         """Latent predictive mean speed at 1-D query times, without the std (hot path).
@@ -399,10 +407,15 @@ class GPModel:
         q = np.asarray(times_s, dtype=float)
         if q.ndim != 1:
             raise ValueError(f"times_s must be a 1-D array, got shape {q.shape}")
-        u = (q[:, None] - self._times_s) * self._inv_sqrt2_gamma
-        e = np.exp(-(u * u))
+        u = q[:, None] - self._times_s
+        u *= self._inv_sqrt2_gamma
+        np.multiply(u, u, out=u)
+        np.negative(u, out=u)
+        np.exp(u, out=u)  # (the same operations as written out, in place)
         c0, c1 = self._coef
-        return e @ self._alpha_s2 + (c0 if c1 == 0.0 else c0 + c1 * q)
+        mu = u @ self._alpha_s2
+        mu += c0 if c1 == 0.0 else c0 + c1 * q
+        return mu
 
     def speed_and_start(self, times_s: Any, x0_m: float) -> tuple[np.ndarray, np.ndarray, float]:
         """Mean and std of the speed at 1-D query times and the position at the first (hot path).
@@ -441,7 +454,12 @@ class GPModel:
             raise ValueError(f"times_s must be a 1-D array of at least 1 time, got shape {q.shape}")
         u = (q[:, None] - self._times_s) * self._inv_sqrt2_gamma
         mu, std = self._mean_std(q, u)
-        return mu, std, float(self._position(float(x0_m), q[:1], u[:1])[0])
+        # _position at the first time in Python floats (the same double operations), but for
+        # the (1, n) @ (n,) product, kept in that shape (BLAS's rounding depends on it)
+        q0 = q.item(0)
+        c0, c1 = self._coef
+        drift = q0 * c0 if c1 == 0.0 else q0 * (c0 + 0.5 * c1 * q0)
+        return mu, std, (float(x0_m) - self._erf0) + drift + (erf(u[:1]) @ self._w_int).item(0)
 
     def predict(self, times_s: Any) -> tuple[np.ndarray, np.ndarray]:
         """Latent (noise-free) predictive mean and standard deviation of the speed.

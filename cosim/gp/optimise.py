@@ -60,14 +60,15 @@ _STALLED = int(CGStatus.STALLED)
 _NOT_FINITE = int(CGStatus.NOT_FINITE)
 
 _BOUND_TOL = 1e-10  # a variable this close to a bound counts as on it
-_FEW_ROWS = 4  # accepted steps and new directions of at most this many rows: row by row
+_FEW_ROWS = 16  # accepted steps and new directions of at most this many rows: row by row
+_FEW_RUN = 4  # rounds in which at most this many rows run: row by row (_CG._round_rows)
 _C1 = 1e-4  # sufficient-decrease (Armijo) constant of the line search
 _C2 = 0.1  # curvature constant of the strong Wolfe conditions (< 0.5 for CG)
 _NO_BRACKET = np.array([np.inf, np.nan, np.nan])  # (a, f, dphi) of a missing high end (read-only)
 _NO_BRACKET.setflags(write=False)
-# ``if _any(mask)`` for ``if mask.any()`` on the 1-D bool masks of the CG loop, which tests a dozen
-# per round: np.count_nonzero costs a third of ndarray.any (no reduction machinery)
-_any = np.count_nonzero
+# ``if 1 in mask.tobytes()`` for ``if mask.any()`` on the 1-D bool masks of the CG loop, which tests
+# a dozen per round: a bool array's bytes are 0 and 1, and the bytes copy of a few elements and
+# a byte search cost a quarter of np.count_nonzero (its Python wrapper), a sixteenth of ndarray.any
 # row-wise reductions as direct ufunc reductions: ndarray.max(1) etc. are these very calls behind
 # a Python wrapper (the same results, bit for bit)
 _row_max = np.maximum.reduce
@@ -216,7 +217,7 @@ def minimise_batch(
     # a start that is already optimal (e.g. a warm start at steady state) needs no CG
     act = ((x0 <= lower + _BOUND_TOL) & (g0 > 0)) | ((x0 >= upper - _BOUND_TOL) & (g0 < 0))
     done = _rmax(np.abs(np.where(act, 0.0, g0))) <= options.gtol
-    if (done & np.isfinite(f0)).all():
+    if 0 not in (done & np.isfinite(f0)).tobytes():  # (all rows; see the note at the top)
         return CGResult(
             x=x0.copy(),
             f=f0.copy(),
@@ -333,8 +334,10 @@ class _CG:
     operations one for one: the bracket update and next trial step of the rows whose trial was
     not accepted (a few per round, :func:`_ls_step`), and, for two variables, the update after
     accepted steps and the new direction of at most ``_FEW_ROWS`` rows (:meth:`_accept_rows`,
-    :meth:`_direction_rows`); on batches of ~10 rows that is cheaper than some dozens of numpy
-    calls on tiny arrays each.
+    :meth:`_direction_rows`; 2.6x cheaper than the batch form for 5-9 rows), and whole rounds
+    in which at most ``_FEW_RUN`` rows still run (:meth:`_round_rows`: the objective is then
+    asked for those rows only); on batches of ~10 rows that is cheaper than some dozens of
+    numpy calls on tiny arrays each.
 
     Bounds: a variable on a bound whose gradient points outwards is frozen (projected gradient)
     and the step is capped where the first free variable reaches its bound.
@@ -359,10 +362,9 @@ class _CG:
             np.asarray(lower, float).tolist(),
             np.asarray(upper, float).tolist(),
         )
-        self.lo_tol_l = (lower + _BOUND_TOL).tolist()
-        self.hi_tol_l = (upper - _BOUND_TOL).tolist()
         self.lo_tol = lower + _BOUND_TOL  # a variable this close to a bound is on it
         self.hi_tol = upper - _BOUND_TOL
+        self.lo_tol_l, self.hi_tol_l = self.lo_tol.tolist(), self.hi_tol.tolist()
         bsize, p = x0.shape
         self.x = x0.copy()
         self.f, self.g = f.copy(), g.copy()
@@ -370,29 +372,29 @@ class _CG:
         self.iters = np.zeros(bsize, dtype=np.int64)
         self.running = np.isfinite(f)
         self.status = np.where(self.running, _MAX_ITER, _NOT_FINITE).astype(np.int8)
-        zeros_p = np.zeros((bsize, p))
-        # search direction, projected gradient, frozen set, and the CG memory of them
-        self.d, self.pg, self.act = zeros_p.copy(), zeros_p.copy(), np.zeros((bsize, p), bool)
-        self.d_prev, self.pg_prev = zeros_p.copy(), zeros_p.copy()
-        self.act_prev = np.zeros((bsize, p), dtype=bool)
-        self.dp0 = -np.ones(bsize)
-        self.amax = np.full(bsize, np.inf)
-        self.acap = np.full(bsize, np.inf)  # a trial this long is on the bound
-        self.bb = np.full(bsize, float(opts.first_step))
-        self.force_sd = np.ones(bsize, dtype=bool)
-        self.sd = np.ones(bsize, dtype=bool)
-        self.eps_f = np.zeros(bsize)
-        # line search: bracket ends (a, f, dphi) as columns, low end's gradient, trial step
-        self.lo = np.zeros((bsize, 3))
-        self.hi = np.zeros((bsize, 3))
-        self.lo_g = zeros_p.copy()
-        self.a_t = np.zeros(bsize)
+        # the internal state in a few blocks (allocations cost more than their few elements),
+        # each array a separate contiguous row of its block:
+        # search direction, projected gradient, the CG memory of them, the low end's gradient
+        self.d, self.pg, self.d_prev, self.pg_prev, self.lo_g = np.zeros((5, bsize, p))
+        # frozen set and its CG memory
+        self.act, self.act_prev = np.zeros((2, bsize, p), dtype=bool)
+        # directional derivative at 0, longest step, a trial this long is on the bound,
+        # inverse curvature, the Armijo slack, trial step
+        vec = np.empty((6, bsize))
+        vec[0] = -1.0
+        vec[1:3] = np.inf
+        vec[3] = float(opts.first_step)
+        vec[4:] = 0.0
+        self.dp0, self.amax, self.acap, self.bb, self.eps_f, self.a_t = vec
+        self.force_sd, self.sd = np.ones((2, bsize), dtype=bool)
+        # line search: bracket ends (a, f, dphi) as columns, and the trial count
+        self.lo, self.hi = np.zeros((2, bsize, 3))
         self.ls_n = np.zeros(bsize, dtype=np.int64)
 
     def _direction(self, mask: np.ndarray) -> None:
         """Convergence test, new search direction and first trial step for the ``mask`` rows."""
         if self.p2 and np.count_nonzero(mask) <= _FEW_ROWS:
-            self._direction_rows(np.flatnonzero(mask).tolist())
+            self._direction_rows(mask.nonzero()[0].tolist())
             return
         opts, lo, hi = self.opts, self.lower, self.upper
         x, g = self.x, self.g
@@ -400,11 +402,11 @@ class _CG:
         pg = np.where(act, 0.0, g)
         conv = mask & (_rmax(np.abs(pg)) <= opts.gtol)
         done = conv | (mask & (self.iters >= opts.max_iter))
-        if _any(done):
+        if 1 in done.tobytes():
             self.status[conv] = _CONVERGED  # the others keep MAX_ITER
             self.running &= ~done
             mask = mask ^ done  # (done is a subset of mask)
-            if not _any(mask):
+            if 1 not in mask.tobytes():
                 return
         ones = self.ones_p
         pgp = self.pg_prev
@@ -420,7 +422,7 @@ class _CG:
         amax = _max_step(x, d, lo, hi)
         # not (sufficiently) downhill, or blocked by a bound: steepest descent instead
         poor = mask & ~((dp0 < 0) & (dp0 * dp0 >= 1e-6 * pg2 * dd) & (amax > 1e-12))
-        if _any(poor):
+        if 1 in poor.tobytes():
             d = np.where(poor[:, None], -pg, d)
             dp0 = np.where(poor, -pg2, dp0)
             dd = np.where(poor, pg2, dd)
@@ -531,35 +533,15 @@ class _CG:
         test, the CG memory) operation for operation; returns ``moved`` without the rows that
         converged by the ``ftol`` test.
         """
-        ftol = self.opts.ftol
         x, f, g = self.x, self.f, self.g
         xo_l, fo_l, go_l = x.tolist(), f.tolist(), g.tolist()
         xn_l, fn_l, gn_l = x_new.tolist(), f_new.tolist(), g_new.tolist()
         acc_l = acc.tolist()
         flat = []
         for r in rows:
-            xo0, xo1 = xo_l[r]
-            xn0, xn1 = xn_l[r]
-            go0, go1 = go_l[r]
-            gn0, gn1 = gn_l[r]
-            s0, s1 = xn0 - xo0, xn1 - xo1
-            sy = _dot2(s0 * (gn0 - go0), s1 * (gn1 - go1))
-            if sy > 0:
-                bb = _dot2(s0 * s0, s1 * s1) / sy
-                bb = bb if bb > 1e-6 or bb != bb else 1e-6
-                self.bb[r] = bb if bb < 1e3 or bb != bb else 1e3
-            fn = fn_l[r]
-            u = abs(fn)
-            if fo_l[r] - fn <= ftol * (1.0 if 1.0 > u else u):
+            if self._accept_row(r, *xo_l[r], fo_l[r], *go_l[r], *xn_l[r], fn_l[r], *gn_l[r],
+                                acc_l[r]):  # fmt: skip
                 flat.append(r)
-            x[r] = (xn0, xn1)
-            f[r] = fn
-            g[r] = (gn0, gn1)
-            self.iters[r] += 1
-            self.d_prev[r] = self.d[r]
-            self.pg_prev[r] = self.pg[r]
-            self.act_prev[r] = self.act[r]
-            self.force_sd[r] = not acc_l[r]  # not a Wolfe step: restart
         if flat:
             self.status[flat] = _CONVERGED
             self.running[flat] = False
@@ -567,15 +549,142 @@ class _CG:
             moved[flat] = False
         return moved
 
+    def _accept_row(
+        self,
+        r: int,
+        xo0: float,
+        xo1: float,
+        fo: float,
+        go0: float,
+        go1: float,
+        xn0: float,
+        xn1: float,
+        fn: float,
+        gn0: float,
+        gn1: float,
+        wolfe: bool,
+    ) -> bool:
+        """The accepted step of row ``r`` (two variables) from ``xo, fo, go`` to ``xn, fn, gn``.
+
+        Updates the row's point, value, gradient, Barzilai-Borwein curvature, iteration count
+        and CG memory; returns whether it converged by the ``ftol`` test (the caller marks it).
+        """
+        s0, s1 = xn0 - xo0, xn1 - xo1
+        sy = _dot2(s0 * (gn0 - go0), s1 * (gn1 - go1))
+        if sy > 0:
+            bb = _dot2(s0 * s0, s1 * s1) / sy
+            bb = bb if bb > 1e-6 or bb != bb else 1e-6
+            self.bb[r] = bb if bb < 1e3 or bb != bb else 1e3
+        u = abs(fn)
+        self.x[r] = (xn0, xn1)
+        self.f[r] = fn
+        self.g[r] = (gn0, gn1)
+        self.iters[r] += 1
+        self.d_prev[r] = self.d[r]
+        self.pg_prev[r] = self.pg[r]
+        self.act_prev[r] = self.act[r]
+        self.force_sd[r] = not wolfe  # not a Wolfe step: restart
+        return fo - fn <= self.opts.ftol * (1.0 if 1.0 > u else u)
+
+    def _round_rows(self, rows: list[int]) -> None:
+        """One round of :meth:`run` when only the ``rows`` run (at most ``_FEW_RUN``, p = 2).
+
+        The batch round's operations for these rows one for one, in Python floats (see
+        :func:`_ls_step` for the float semantics): the trial point, one objective call (for the
+        ``running`` rows only), the Wolfe tests, the line-search step of a pending row, the
+        accepted step (:meth:`_accept_row`), a failed line search and the new directions
+        (:meth:`_direction_rows`). Rows are independent, so taking them one by one changes
+        nothing.
+        """
+        run = self.running
+        x, d, a_t = self.x, self.d, self.a_t
+        lo0, lo1 = self.lower_l
+        hi0, hi1 = self.upper_l
+        xt = x.copy()  # (the rows that do not run keep their points: the callback ignores them)
+        trial = []
+        for r in rows:
+            xo0, xo1 = x[r].tolist()
+            d0, d1 = d[r].tolist()
+            a = a_t.item(r)
+            t0 = xo0 + a * d0
+            t0 = t0 if t0 > lo0 or t0 != t0 else lo0
+            t0 = t0 if t0 < hi0 or t0 != t0 else hi0
+            t1 = xo1 + a * d1
+            t1 = t1 if t1 > lo1 or t1 != t1 else lo1
+            t1 = t1 if t1 < hi1 or t1 != t1 else hi1
+            xt[r] = (t0, t1)
+            trial.append((r, xo0, xo1, d0, d1, a, t0, t1))
+        ft, gt = self.fun(xt, run)
+        self.nevals += run
+        self.ls_n += 1
+        newdir = []
+        max_ls, lo, hi, lo_g = self.opts.max_line_search, self.lo, self.hi, self.lo_g
+        for r, xo0, xo1, d0, d1, a, t0, t1 in trial:
+            f_t = ft.item(r)
+            gt0, gt1 = gt[r].tolist()
+            dpt = _dot2(gt0 * d0, gt1 * d1)
+            dp0 = self.dp0.item(r)
+            fo = self.f.item(r)
+            armijo = f_t <= fo + _C1 * a * dp0 + self.eps_f.item(r)  # False for inf
+            if armijo and (abs(dpt) <= -_C2 * dp0 or (dpt < 0 and a >= self.acap.item(r))):
+                xn0, xn1, fn, gn0, gn1, wolfe = t0, t1, f_t, gt0, gt1, True
+            else:
+                up = not armijo or dpt > 0.0
+                a_new, give = _ls_step(a, f_t, dpt, lo[r].tolist(), hi[r].tolist(), up,
+                                       self.amax.item(r))  # fmt: skip
+                if up:
+                    hi[r] = (a, f_t, dpt)
+                else:
+                    lo[r] = (a, f_t, dpt)
+                    lo_g[r] = gt[r]
+                a_t[r] = a_new
+                if not (give or self.ls_n.item(r) >= max_ls):
+                    continue
+                a1, fn, _ = lo[r].tolist()
+                if not a1 > 0:  # the line search failed
+                    sd = self.sd.item(r)
+                    if sd:  # even steepest descent finds no measurable decrease
+                        self.status[r] = _STALLED
+                        run[r] = False
+                    self.force_sd[r] = True
+                    if not sd:
+                        newdir.append(r)
+                    continue
+                # the best point found, the low end
+                xn0 = xo0 + a1 * d0
+                xn0 = xn0 if xn0 > lo0 or xn0 != xn0 else lo0
+                xn0 = xn0 if xn0 < hi0 or xn0 != xn0 else hi0
+                xn1 = xo1 + a1 * d1
+                xn1 = xn1 if xn1 > lo1 or xn1 != xn1 else lo1
+                xn1 = xn1 if xn1 < hi1 or xn1 != xn1 else hi1
+                gn0, gn1 = lo_g[r].tolist()
+                wolfe = False
+            go0, go1 = self.g[r].tolist()
+            if self._accept_row(r, xo0, xo1, fo, go0, go1, xn0, xn1, fn, gn0, gn1, wolfe):
+                self.status[r] = _CONVERGED
+                run[r] = False
+            else:
+                newdir.append(r)
+        if newdir:
+            self._direction_rows(newdir)
+
     def run(self) -> None:
         opts, fun = self.opts, self.fun
         lo_b, hi_b = self.lower, self.upper
         self._direction(self.running.copy())
         max_rounds = (opts.max_iter + 2) * (opts.max_line_search + 1)
         x, d, lo, hi = self.x, self.d, self.lo, self.hi
+        p2 = self.p2
         for _ in range(max_rounds):
             run = self.running
-            if not _any(run):
+            if p2:
+                rows = run.nonzero()[0]
+                if rows.size <= _FEW_RUN:
+                    if not rows.size:
+                        break
+                    self._round_rows(rows.tolist())
+                    continue
+            elif 1 not in run.tobytes():
                 break
             a_t, dp0, f0 = self.a_t, self.dp0, self.f
             xt = np.minimum(np.maximum(x + a_t[:, None] * d, lo_b), hi_b)
@@ -587,7 +696,7 @@ class _CG:
             acc = run & armijo & ((np.abs(dpt) <= -_C2 * dp0) | ((dpt < 0) & (a_t >= self.acap)))
             pend = run ^ acc  # (acc is a subset of run)
             giveup = None
-            if _any(pend):
+            if 1 in pend.tobytes():
                 # the bracket update and the next trial step of each pending row (a few per
                 # round) in Python floats: see _ls_step
                 max_ls, lo_g = opts.max_line_search, self.lo_g
@@ -595,7 +704,7 @@ class _CG:
                 lo_l, hi_l = lo.tolist(), hi.tolist()
                 amax_l, ls_l = self.amax.tolist(), self.ls_n.tolist()
                 gv = None
-                for r in np.flatnonzero(pend).tolist():
+                for r in pend.nonzero()[0].tolist():
                     at, f_t, dp = a_l[r], ft_l[r], dpt_l[r]
                     # the trial becomes the high end, or (sufficient decrease, still
                     # descending) the new low end
@@ -613,7 +722,7 @@ class _CG:
                         gv[r] = True
                 giveup = gv
             if giveup is None:
-                if not _any(acc):
+                if 1 not in acc.tobytes():
                     continue
                 moved, fail, newdir = acc, None, None
                 x_new, f_new, g_new = xt, ft, gt
@@ -627,9 +736,9 @@ class _CG:
                 x_new = np.where(acc[:, None], xt, x_lo)
                 f_new = np.where(acc, ft, f1)
                 g_new = np.where(acc[:, None], gt, self.lo_g)
-            n_moved = _any(moved)
+            n_moved = np.count_nonzero(moved)
             if n_moved and self.p2 and n_moved <= _FEW_ROWS:
-                moved = self._accept_rows(np.flatnonzero(moved).tolist(), moved, x_new, f_new,
+                moved = self._accept_rows(moved.nonzero()[0].tolist(), moved, x_new, f_new,
                                           g_new, acc)  # fmt: skip
                 newdir = moved if newdir is None else newdir | moved
             elif n_moved:
@@ -647,15 +756,15 @@ class _CG:
                 np.copyto(self.pg_prev, self.pg, where=m1)
                 np.copyto(self.act_prev, self.act, where=m1)
                 np.copyto(self.force_sd, ~acc, where=moved)  # not a Wolfe step: restart
-                if _any(flat):
+                if 1 in flat.tobytes():
                     self.status[flat] = _CONVERGED
                     self.running &= ~flat
                     moved = moved & ~flat
                 newdir = moved if newdir is None else newdir | moved
-            if fail is not None and _any(fail):
+            if fail is not None and 1 in fail.tobytes():
                 stalled = fail & self.sd  # even steepest descent finds no measurable decrease
                 self.status[stalled] = _STALLED
                 self.running &= ~stalled
                 self.force_sd |= fail
-            if newdir is not None and _any(newdir):
+            if newdir is not None and 1 in newdir.tobytes():
                 self._direction(newdir)
