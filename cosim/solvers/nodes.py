@@ -263,6 +263,8 @@ class DAQPNodes:
         self._n = n
         self._m = m
         self._Acat = np.empty((m + p, n))
+        self._P: np.ndarray | None = None  # the problem's P when _H was taken
+        self._H: np.ndarray | None = None
         self._eps = eps
         # views of the variable-bound and row-bound parts (written in place)
         self._bu_x, self._bl_x = self._bu[:n], self._bl[:n]
@@ -288,16 +290,22 @@ class DAQPNodes:
             self._bl_e[:] = p.b
         np.minimum(p.hu, 1e30, out=self._bu_g)
         np.maximum(p.hl, -1e30, out=self._bl_g)
-        H = p.P.T if p.P.flags.fnc else p.P  # symmetric: the transpose is C-ordered
-        f = p.c
-        np.minimum(p.ub, 1e30, out=self._bu_x)
-        np.maximum(p.lb, -1e30, out=self._bl_x)
+        P = p.P
+        if P is not self._P:  # the C-ordered H of this P object (the problem's arrays are
+            self._P = P       # rewritten in place: its view stays valid)
+            self._H = P.T if P.flags.fnc else P  # symmetric: the transpose is C-ordered
         if not self._setup:
-            self.model.setup(H, f, self._Acat, self._bu, self._bl, self._sense)
+            np.minimum(p.ub, 1e30, out=self._bu_x)
+            np.maximum(p.lb, -1e30, out=self._bl_x)
+            self.model.setup(self._H, p.c, self._Acat, self._bu, self._bl, self._sense)
             self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
             self._setup = True
         else:
-            self.model.update(H=H, f=f, A=self._Acat, bupper=self._bu, blower=self._bl)
+            # the model holds ``_bu``, ``_bl`` (and ``_Acat``) themselves: the row bounds just
+            # written are read by the next update; a new H, f or A recomputes DAQP's bound
+            # terms from them anyway (the same C work as passing them again), and every solve
+            # writes its node's variable bounds and updates the bounds before solving
+            self.model.update(H=self._H, f=p.c, A=self._Acat)
         self.stale = False
 
     def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, float]:
@@ -308,11 +316,12 @@ class DAQPNodes:
         np.maximum(lb, -1e30, out=self._bl_x)
         # the constraint types given again at every solve: without them DAQP warm-starts from
         # the previous solve's active set (of another node or tick), which left it on wrong node
-        # solutions (5,000-node ticks that a fresh model solves at the root)
-        self.model.update(bupper=self._bu, blower=self._bl, sense=self._sense)
-        x, _, flag, _ = self.model.solve()
+        # solutions (5,000-node ticks that a fresh model solves at the root). The model holds
+        # ``_bl`` itself (set up with it): ``bupper`` alone sets the same update flag
+        self.model.update(bupper=self._bu, sense=self._sense)
+        x, _, flag, _ = self.model.solve()  # x: a fresh array (the model returns a copy)
         if flag >= 1:
-            return OK, x.copy(), _INF
+            return OK, x, _INF
         if flag == -1:
             return INFEASIBLE, None, _INF
         return FAILED, None, _INF
