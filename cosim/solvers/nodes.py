@@ -163,8 +163,10 @@ class PIQPNodes:
         Gf = p.G.ravel(order="F")
         Af = np.asfortranarray(p.A).ravel(order="F") if p.A is not None else None
         # a new setup only when a nonzero appears outside the pattern set up so far
-        grow = (not self._setup or Pf[self._p_out].any() or Gf[self._g_out].any()
-                or (Af is not None and Af[self._a_out].any()))
+        # (count_nonzero: the truth of any(), NaN counted, -0.0 not)
+        grow = (not self._setup or np.count_nonzero(Pf.take(self._p_out))
+                or np.count_nonzero(Gf.take(self._g_out))
+                or (Af is not None and np.count_nonzero(Af.take(self._a_out))))
         if grow:
             pm = np.triu(p.P) != 0.0
             np.fill_diagonal(pm, True)
@@ -216,8 +218,9 @@ class PIQPNodes:
         s.update(x_l=lb, x_u=ub)
         status = s.solve()
         if status == piqp.PIQP_SOLVED:
-            self.dual_obj = float(s.result.info.dual_obj)
-            return OK, np.array(s.result.x, copy=True), self.dual_obj
+            res = s.result  # one wrapper of the result (a property access each)
+            self.dual_obj = float(res.info.dual_obj)
+            return OK, np.array(res.x, copy=True), self.dual_obj
         if status == piqp.PIQP_PRIMAL_INFEASIBLE:
             return INFEASIBLE, None, self.dual_obj
         if self.gap_rel > 0.0 and status == piqp.PIQP_MAX_ITER_REACHED:
