@@ -79,7 +79,8 @@ class Search:
             # phi[gi, j] as one flat gather: phi_flat[gi_off + j]
             self._phi_flat = np.ascontiguousarray(self._phi).ravel()
             self._gi_off = self._gi * self._grid.size
-        self._free_bin = np.empty(0, dtype=np.int64)
+        self._no_bin = np.empty(0, dtype=np.int64)
+        self._free_bin: np.ndarray | None = self._no_bin  # None: not yet found this tick
         self._tick_ready = False
         # what the last rounded point violates, kept unevaluated (see _violated_rows)
         self._viol_src: tuple[np.ndarray, bool] | None = None
@@ -96,14 +97,11 @@ class Search:
         self._nodes.mark_stale()
 
     def _prepare_search(self) -> None:
-        """What rounding and branching need of this tick's data (cost-free binaries, the row
-        tolerances); not needed by a problem with nothing to branch on."""
+        """What rounding and branching need of this tick's data (the row tolerances; the
+        cost-free binaries on first use, :meth:`_free_binaries`); not needed by a problem with
+        nothing to branch on."""
         p = self.problem
-        ints = self._int
-        if ints.size:
-            binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
-            nocost = (p.c[ints] == 0.0) & ~np.logical_or.reduce(p.P[:, ints] != 0.0, axis=0)
-            self._free_bin = ints[binary & nocost]
+        self._free_bin = None if self._int.size else self._no_bin
         self._int_nz = None
         self._gc = {}
         tol = self.feas_tol
@@ -112,6 +110,18 @@ class Search:
             self._hl_tol = p.hl - tol * (1.0 + np.abs(p.hl))
         self._hu_col, self._hl_col = self._hu_tol[:, None], self._hl_tol[:, None]
         self._tick_ready = True
+
+    def _free_binaries(self) -> np.ndarray:
+        """This tick's cost-free binaries (found on first use: only a rounded point that
+        violates a row, or an event branching, asks for them)."""
+        fb = self._free_bin
+        if fb is None:
+            p = self.problem
+            ints = self._int
+            binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
+            nocost = (p.c[ints] == 0.0) & ~np.logical_or.reduce(p.P[:, ints] != 0.0, axis=0)
+            fb = self._free_bin = ints[binary & nocost]
+        return fb
 
     # -- rounding and branching ------------------------------------------------------------
 
@@ -142,7 +152,7 @@ class Search:
         if total > 0.0:
             # greedy repair by flipping cost-free binaries (their value is free for a given
             # rest of the point: the modes are read off the trajectory)
-            cand = self._free_bin
+            cand = self._free_binaries()
             cand = cand[lb[cand] < ub[cand]] if cand.size else cand
             if cand.size == 0:
                 self._viol_src = (viol, False)
@@ -317,7 +327,7 @@ class Search:
                 if objr <= obj_p + abs_gap + rel_gap * abs(objr):
                     continue  # the node is solved (its relaxation's solution is integral)
             j = -1
-            if self._ev is not None and self._free_bin.size and (
+            if self._ev is not None and self._free_binaries().size and (
                     zr is not None or self._candidate(z, lb, ub, snap_events=False) is not None):
                 # the relaxation's optimum is attained (or nearly, with the events snapped)
                 # with integral (repaired, cost-free) binaries: branch on the events
