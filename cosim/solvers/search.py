@@ -12,6 +12,7 @@ the node's bound.
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import math
 
@@ -24,6 +25,7 @@ from .propagate import BoundPropagation
 __all__ = ["Search"]
 
 _INF = math.inf
+_NO_ERRSTATE = contextlib.nullcontext()
 
 
 class Search:
@@ -84,7 +86,8 @@ class Search:
         self._tick_ready = False
         # what the last rounded point violates, kept unevaluated (see _violated_rows)
         self._viol_src: tuple[np.ndarray, bool] | None = None
-        self._gc: dict[bytes, np.ndarray] = {}  # G[:, candidates] per candidate set, per tick
+        # G[:, candidates] per candidate set, per tick, and whether it is finite
+        self._gc: dict[bytes, tuple[np.ndarray, bool]] = {}
         self._int_nz: np.ndarray | None = None  # G[:, integer] != 0 (0/1 floats), on first use
         # columns whose bounds propagation may tighten: integers and event deviations
         J = np.r_[self._int, ev.e_index if ev is not None else np.empty(0, np.int64)]
@@ -158,11 +161,18 @@ class Search:
                 self._viol_src = (viol, False)
                 return None
             ckey = cand.tobytes()
-            Gc = self._gc.get(ckey)
-            if Gc is None:
-                Gc = self._gc[ckey] = p.G[:, cand]
+            gce = self._gc.get(ckey)
+            if gce is None:
+                Gc = p.G[:, cand]
+                gce = self._gc[ckey] = (Gc, bool(np.isfinite(Gc).all()))
+            Gc, gc_finite = gce
             hu_t, hl_t = self._hu_col, self._hl_col
-            with np.errstate(invalid="ignore"):
+            # a finite total means a finite G zr (an inf or NaN in G or zr makes the gemv's
+            # rows inf or NaN), row bounds without NaN, hu_tol > -inf and hl_tol < inf, and
+            # 0/1 candidates: with a finite Gc no operation below can be invalid (inf - inf,
+            # 0 inf), and the errstate context (~2 us) is only entered otherwise
+            with (_NO_ERRSTATE if gc_finite and math.isfinite(total)
+                  else np.errstate(invalid="ignore")):
                 for _ in range(2 * cand.size):
                     d = 1.0 - 2.0 * zr[cand]
                     gn = gz[:, None] + Gc * d[None, :]
