@@ -86,6 +86,8 @@ class Search:
         self._tick_ready = False
         # what the last rounded point violates, kept unevaluated (see _violated_rows)
         self._viol_src: tuple[np.ndarray, bool] | None = None
+        # the last rounded relaxation's integers: (z, z[integer], z[integer].round())
+        self._zround: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         # G[:, candidates] per candidate set, per tick, and whether it is finite
         self._gc: dict[bytes, tuple[np.ndarray, bool]] = {}
         self._int_nz: np.ndarray | None = None  # G[:, integer] != 0 (0/1 floats), on first use
@@ -137,7 +139,10 @@ class Search:
         zr = z.copy()
         ints = self._int
         if ints.size:
-            zr[ints] = z[ints].round()
+            zi = z[ints]
+            zir = zi.round()
+            zr[ints] = zir
+            self._zround = (z, zi, zir)  # for _select on the same z
         ev = self._ev
         if ev is not None and snap_events:
             j = self._mid.searchsorted(z[ev.e_index])  # the nearest grid point
@@ -235,10 +240,16 @@ class Search:
         deviation farthest from the grid.
         """
         frac = None
-        if self._int.size:
-            zi = z[self._int]
-            free = lb[self._int] < ub[self._int]
-            frac = np.abs(zi - zi.round())
+        ints = self._int
+        if ints.size:
+            zround = self._zround
+            if zround is not None and zround[0] is z:  # rounded by _candidate
+                zi, zir = zround[1], zround[2]
+            else:
+                zi = z[ints]
+                zir = zi.round()
+            free = lb[ints] < ub[ints]
+            frac = np.abs(zi - zir)
             frac[~free] = 0.0
             idx = (frac > self.int_tol).nonzero()[0]
             vr = self._violated_rows() if idx.size > 1 else None
@@ -246,14 +257,15 @@ class Search:
                 # prefer the fractional integers that enter a row the rounded (repaired)
                 # relaxation violates: the others can be read off the rest of the point
                 if self._int_nz is None:
-                    self._int_nz = (self.problem.G[:, self._int] != 0.0).astype(float)
+                    self._int_nz = (self.problem.G[:, ints] != 0.0).astype(float)
                 # how many violated rows each enters (exact 0/1 counts)
                 inv = vr.astype(float).dot(self._int_nz)[idx] > 0.0
                 if np.count_nonzero(inv):
                     idx = idx[inv]
             if idx.size:
                 j = int(idx[0]) if self.branching == "first" else int(idx[np.argmax(frac[idx])])
-                return int(self._int[j]), math.floor(zi[j]), math.floor(zi[j]) + 1.0
+                fl = math.floor(zi[j])
+                return int(ints[j]), fl, fl + 1.0
         if self._ev is not None:
             branch = self._select_event(z, lb, ub)
             if branch[0] >= 0:
@@ -261,8 +273,9 @@ class Search:
         if frac is not None:
             j = int(frac.argmax())
             if frac[j] > 1e-9:
-                zi = z[self._int]
-                return int(self._int[j]), math.floor(zi[j]), math.floor(zi[j]) + 1.0
+                zi = z[ints]
+                fl = math.floor(zi[j])
+                return int(ints[j]), fl, fl + 1.0
         return -1, 0.0, 0.0
 
     # -- the search ------------------------------------------------------------------------
