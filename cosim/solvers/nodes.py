@@ -36,6 +36,10 @@ OK, INFEASIBLE, FAILED = 0, 1, 2
 """Node verdicts: solved, infeasible, failed (iteration limit, numerical trouble)."""
 
 _INF = math.inf
+# the clamp values as 0-d float64 arrays: the same operands as the Python floats, without their
+# conversion in every ufunc call (~0.3 us each)
+_BIG = np.array(1e30)
+_NEG_BIG = np.array(-1e30)
 
 
 class NodeSolver(Protocol):
@@ -291,8 +295,8 @@ class DAQPNodes:
             self._Acat[m:] = p.A
             self._bu_e[:] = p.b
             self._bl_e[:] = p.b
-        np.minimum(p.hu, 1e30, out=self._bu_g)
-        np.maximum(p.hl, -1e30, out=self._bl_g)
+        np.minimum(p.hu, _BIG, out=self._bu_g)
+        np.maximum(p.hl, _NEG_BIG, out=self._bl_g)
         P = p.P
         if P is not self._P:  # the C-ordered H of this P object (the problem's arrays are
             self._P = P       # rewritten in place: its view stays valid)
@@ -315,8 +319,8 @@ class DAQPNodes:
         """See :meth:`NodeSolver.solve` (an active-set solution is exact: ``dual_obj`` is inf)."""
         if self.stale:
             self._refresh()
-        np.minimum(ub, 1e30, out=self._bu_x)
-        np.maximum(lb, -1e30, out=self._bl_x)
+        np.minimum(ub, _BIG, out=self._bu_x)
+        np.maximum(lb, _NEG_BIG, out=self._bl_x)
         # the constraint types given again at every solve: without them DAQP warm-starts from
         # the previous solve's active set (of another node or tick), which left it on wrong node
         # solutions (5,000-node ticks that a fresh model solves at the root). The model holds

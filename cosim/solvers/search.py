@@ -26,6 +26,11 @@ __all__ = ["Search"]
 
 _INF = math.inf
 _NO_ERRSTATE = contextlib.nullcontext()
+# constants of the per-node ufunc calls as 0-d float64 arrays: the same operands as the Python
+# floats, without their conversion in every call
+_ZERO = np.array(0.0)
+_ONE = np.array(1.0)
+_TWO = np.array(2.0)
 
 
 class Search:
@@ -156,7 +161,7 @@ class Search:
         viol = np.maximum(gz - self._hu_tol, self._hl_tol - gz)
         # the total violation is positive exactly when some row is violated (and NaN, as the
         # largest violation is, when a violation is NaN)
-        total = float(np.add.reduce(np.maximum(viol, 0.0)))
+        total = float(np.add.reduce(np.maximum(viol, _ZERO)))
         if total > 0.0:
             # greedy repair by flipping cost-free binaries (their value is free for a given
             # rest of the point: the modes are read off the trajectory)
@@ -179,13 +184,13 @@ class Search:
             with (_NO_ERRSTATE if gc_finite and math.isfinite(total)
                   else np.errstate(invalid="ignore")):
                 for _ in range(2 * cand.size):
-                    d = 1.0 - 2.0 * zr[cand]
-                    gn = gz[:, None] + Gc * d[None, :]
+                    d = _ONE - _TWO * zr[cand]
+                    gn = gz[:, None] + Gc * d  # d broadcast along the rows
                     # (max(gn - hu, 0) + max(hl - gn, 0)).sum(axis=0), in place
                     va = gn - hu_t
-                    np.maximum(va, 0.0, out=va)
+                    np.maximum(va, _ZERO, out=va)
                     vb = hl_t - gn
-                    np.maximum(vb, 0.0, out=vb)
+                    np.maximum(vb, _ZERO, out=vb)
                     va += vb
                     vn = np.add.reduce(va, axis=0)
                     k = int(vn.argmin())
