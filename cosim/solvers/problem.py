@@ -16,6 +16,8 @@ import numpy as np
 
 __all__ = ["EventBlock", "NodeProblem", "BnBResult"]
 
+_HALF = np.array(0.5)  # 0.5 as a 0-d float64 array: the same product, no conversion per call
+
 
 @dataclass(slots=True)
 class EventBlock:
@@ -79,7 +81,7 @@ class NodeProblem:
         """``0.5 z'Pz + c'z``."""
         # ndarray.dot: the BLAS calls of ``0.5 * z @ (P @ z) + c @ z`` (gemv, ddot; same bits)
         # without matmul's dispatch cost
-        return float((0.5 * z).dot(self.P.dot(z)) + self.c.dot(z))
+        return float((_HALF * z).dot(self.P.dot(z)) + self.c.dot(z))
 
 
 @dataclass(slots=True)

@@ -65,6 +65,7 @@ class Search:
                  gap_rel: float = 0.0):
         self.problem = prob
         self.feas_tol = feas_tol
+        self._feas_tol0 = np.array(float(feas_tol))  # 0-d: the same operand, no conversion
         self.int_tol = 1e-6
         self.branching = branching
         self.propagate = propagate
@@ -114,10 +115,10 @@ class Search:
         self._free_bin = None if self._int.size else self._no_bin
         self._int_nz = None
         self._gc = {}
-        tol = self.feas_tol
+        tol = self._feas_tol0
         with np.errstate(invalid="ignore"):
-            self._hu_tol = p.hu + tol * (1.0 + np.abs(p.hu))
-            self._hl_tol = p.hl - tol * (1.0 + np.abs(p.hl))
+            self._hu_tol = p.hu + tol * (_ONE + np.abs(p.hu))
+            self._hl_tol = p.hl - tol * (_ONE + np.abs(p.hl))
         self._hu_col, self._hl_col = self._hu_tol[:, None], self._hl_tol[:, None]
         self._tick_ready = True
 
