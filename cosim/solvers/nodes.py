@@ -36,6 +36,10 @@ OK, INFEASIBLE, FAILED = 0, 1, 2
 """Node verdicts: solved, infeasible, failed (iteration limit, numerical trouble)."""
 
 _INF = math.inf
+# the clamp values as 0-d float64 arrays: the same operands as the Python floats, without their
+# conversion in every ufunc call (~0.3 us each)
+_BIG = np.array(1e30)
+_NEG_BIG = np.array(-1e30)
 
 
 class NodeSolver(Protocol):
@@ -163,8 +167,10 @@ class PIQPNodes:
         Gf = p.G.ravel(order="F")
         Af = np.asfortranarray(p.A).ravel(order="F") if p.A is not None else None
         # a new setup only when a nonzero appears outside the pattern set up so far
-        grow = (not self._setup or Pf[self._p_out].any() or Gf[self._g_out].any()
-                or (Af is not None and Af[self._a_out].any()))
+        # (count_nonzero: the truth of any(), NaN counted, -0.0 not)
+        grow = (not self._setup or np.count_nonzero(Pf.take(self._p_out))
+                or np.count_nonzero(Gf.take(self._g_out))
+                or (Af is not None and np.count_nonzero(Af.take(self._a_out))))
         if grow:
             pm = np.triu(p.P) != 0.0
             np.fill_diagonal(pm, True)
@@ -216,8 +222,9 @@ class PIQPNodes:
         s.update(x_l=lb, x_u=ub)
         status = s.solve()
         if status == piqp.PIQP_SOLVED:
-            self.dual_obj = float(s.result.info.dual_obj)
-            return OK, np.array(s.result.x, copy=True), self.dual_obj
+            res = s.result  # one wrapper of the result (a property access each)
+            self.dual_obj = float(res.info.dual_obj)
+            return OK, np.array(res.x, copy=True), self.dual_obj
         if status == piqp.PIQP_PRIMAL_INFEASIBLE:
             return INFEASIBLE, None, self.dual_obj
         if self.gap_rel > 0.0 and status == piqp.PIQP_MAX_ITER_REACHED:
@@ -263,6 +270,8 @@ class DAQPNodes:
         self._n = n
         self._m = m
         self._Acat = np.empty((m + p, n))
+        self._P: np.ndarray | None = None  # the problem's P when _H was taken
+        self._H: np.ndarray | None = None
         self._eps = eps
         # views of the variable-bound and row-bound parts (written in place)
         self._bu_x, self._bl_x = self._bu[:n], self._bl[:n]
@@ -286,33 +295,40 @@ class DAQPNodes:
             self._Acat[m:] = p.A
             self._bu_e[:] = p.b
             self._bl_e[:] = p.b
-        np.minimum(p.hu, 1e30, out=self._bu_g)
-        np.maximum(p.hl, -1e30, out=self._bl_g)
-        H = p.P.T if p.P.flags.fnc else p.P  # symmetric: the transpose is C-ordered
-        f = p.c
-        np.minimum(p.ub, 1e30, out=self._bu_x)
-        np.maximum(p.lb, -1e30, out=self._bl_x)
+        np.minimum(p.hu, _BIG, out=self._bu_g)
+        np.maximum(p.hl, _NEG_BIG, out=self._bl_g)
+        P = p.P
+        if P is not self._P:  # the C-ordered H of this P object (the problem's arrays are
+            self._P = P       # rewritten in place: its view stays valid)
+            self._H = P.T if P.flags.fnc else P  # symmetric: the transpose is C-ordered
         if not self._setup:
-            self.model.setup(H, f, self._Acat, self._bu, self._bl, self._sense)
+            np.minimum(p.ub, 1e30, out=self._bu_x)
+            np.maximum(p.lb, -1e30, out=self._bl_x)
+            self.model.setup(self._H, p.c, self._Acat, self._bu, self._bl, self._sense)
             self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
             self._setup = True
         else:
-            self.model.update(H=H, f=f, A=self._Acat, bupper=self._bu, blower=self._bl)
+            # the model holds ``_bu``, ``_bl`` (and ``_Acat``) themselves: the row bounds just
+            # written are read by the next update; a new H, f or A recomputes DAQP's bound
+            # terms from them anyway (the same C work as passing them again), and every solve
+            # writes its node's variable bounds and updates the bounds before solving
+            self.model.update(H=self._H, f=p.c, A=self._Acat)
         self.stale = False
 
     def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, float]:
         """See :meth:`NodeSolver.solve` (an active-set solution is exact: ``dual_obj`` is inf)."""
         if self.stale:
             self._refresh()
-        np.minimum(ub, 1e30, out=self._bu_x)
-        np.maximum(lb, -1e30, out=self._bl_x)
+        np.minimum(ub, _BIG, out=self._bu_x)
+        np.maximum(lb, _NEG_BIG, out=self._bl_x)
         # the constraint types given again at every solve: without them DAQP warm-starts from
         # the previous solve's active set (of another node or tick), which left it on wrong node
-        # solutions (5,000-node ticks that a fresh model solves at the root)
-        self.model.update(bupper=self._bu, blower=self._bl, sense=self._sense)
-        x, _, flag, _ = self.model.solve()
+        # solutions (5,000-node ticks that a fresh model solves at the root). The model holds
+        # ``_bl`` itself (set up with it): ``bupper`` alone sets the same update flag
+        self.model.update(bupper=self._bu, sense=self._sense)
+        x, _, flag, _ = self.model.solve()  # x: a fresh array (the model returns a copy)
         if flag >= 1:
-            return OK, x.copy(), _INF
+            return OK, x, _INF
         if flag == -1:
             return INFEASIBLE, None, _INF
         return FAILED, None, _INF

@@ -12,6 +12,7 @@ the node's bound.
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import math
 
@@ -24,6 +25,12 @@ from .propagate import BoundPropagation
 __all__ = ["Search"]
 
 _INF = math.inf
+_NO_ERRSTATE = contextlib.nullcontext()
+# constants of the per-node ufunc calls as 0-d float64 arrays: the same operands as the Python
+# floats, without their conversion in every call
+_ZERO = np.array(0.0)
+_ONE = np.array(1.0)
+_TWO = np.array(2.0)
 
 
 class Search:
@@ -58,6 +65,7 @@ class Search:
                  gap_rel: float = 0.0):
         self.problem = prob
         self.feas_tol = feas_tol
+        self._feas_tol0 = np.array(float(feas_tol))  # 0-d: the same operand, no conversion
         self.int_tol = 1e-6
         self.branching = branching
         self.propagate = propagate
@@ -79,11 +87,15 @@ class Search:
             # phi[gi, j] as one flat gather: phi_flat[gi_off + j]
             self._phi_flat = np.ascontiguousarray(self._phi).ravel()
             self._gi_off = self._gi * self._grid.size
-        self._free_bin = np.empty(0, dtype=np.int64)
+        self._no_bin = np.empty(0, dtype=np.int64)
+        self._free_bin: np.ndarray | None = self._no_bin  # None: not yet found this tick
         self._tick_ready = False
         # what the last rounded point violates, kept unevaluated (see _violated_rows)
         self._viol_src: tuple[np.ndarray, bool] | None = None
-        self._gc: dict[bytes, np.ndarray] = {}  # G[:, candidates] per candidate set, per tick
+        # the last rounded relaxation's integers: (z, z[integer], z[integer].round())
+        self._zround: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # G[:, candidates] per candidate set, per tick, and whether it is finite
+        self._gc: dict[bytes, tuple[np.ndarray, bool]] = {}
         self._int_nz: np.ndarray | None = None  # G[:, integer] != 0 (0/1 floats), on first use
         # columns whose bounds propagation may tighten: integers and event deviations
         J = np.r_[self._int, ev.e_index if ev is not None else np.empty(0, np.int64)]
@@ -96,22 +108,31 @@ class Search:
         self._nodes.mark_stale()
 
     def _prepare_search(self) -> None:
-        """What rounding and branching need of this tick's data (cost-free binaries, the row
-        tolerances); not needed by a problem with nothing to branch on."""
+        """What rounding and branching need of this tick's data (the row tolerances; the
+        cost-free binaries on first use, :meth:`_free_binaries`); not needed by a problem with
+        nothing to branch on."""
         p = self.problem
-        ints = self._int
-        if ints.size:
-            binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
-            nocost = (p.c[ints] == 0.0) & ~np.logical_or.reduce(p.P[:, ints] != 0.0, axis=0)
-            self._free_bin = ints[binary & nocost]
+        self._free_bin = None if self._int.size else self._no_bin
         self._int_nz = None
         self._gc = {}
-        tol = self.feas_tol
+        tol = self._feas_tol0
         with np.errstate(invalid="ignore"):
-            self._hu_tol = p.hu + tol * (1.0 + np.abs(p.hu))
-            self._hl_tol = p.hl - tol * (1.0 + np.abs(p.hl))
+            self._hu_tol = p.hu + tol * (_ONE + np.abs(p.hu))
+            self._hl_tol = p.hl - tol * (_ONE + np.abs(p.hl))
         self._hu_col, self._hl_col = self._hu_tol[:, None], self._hl_tol[:, None]
         self._tick_ready = True
+
+    def _free_binaries(self) -> np.ndarray:
+        """This tick's cost-free binaries (found on first use: only a rounded point that
+        violates a row, or an event branching, asks for them)."""
+        fb = self._free_bin
+        if fb is None:
+            p = self.problem
+            ints = self._int
+            binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
+            nocost = (p.c[ints] == 0.0) & ~np.logical_or.reduce(p.P[:, ints] != 0.0, axis=0)
+            fb = self._free_bin = ints[binary & nocost]
+        return fb
 
     # -- rounding and branching ------------------------------------------------------------
 
@@ -124,7 +145,10 @@ class Search:
         zr = z.copy()
         ints = self._int
         if ints.size:
-            zr[ints] = z[ints].round()
+            zi = z[ints]
+            zir = zi.round()
+            zr[ints] = zir
+            self._zround = (z, zi, zir)  # for _select on the same z
         ev = self._ev
         if ev is not None and snap_events:
             j = self._mid.searchsorted(z[ev.e_index])  # the nearest grid point
@@ -138,29 +162,36 @@ class Search:
         viol = np.maximum(gz - self._hu_tol, self._hl_tol - gz)
         # the total violation is positive exactly when some row is violated (and NaN, as the
         # largest violation is, when a violation is NaN)
-        total = float(np.add.reduce(np.maximum(viol, 0.0)))
+        total = float(np.add.reduce(np.maximum(viol, _ZERO)))
         if total > 0.0:
             # greedy repair by flipping cost-free binaries (their value is free for a given
             # rest of the point: the modes are read off the trajectory)
-            cand = self._free_bin
+            cand = self._free_binaries()
             cand = cand[lb[cand] < ub[cand]] if cand.size else cand
             if cand.size == 0:
                 self._viol_src = (viol, False)
                 return None
             ckey = cand.tobytes()
-            Gc = self._gc.get(ckey)
-            if Gc is None:
-                Gc = self._gc[ckey] = p.G[:, cand]
+            gce = self._gc.get(ckey)
+            if gce is None:
+                Gc = p.G[:, cand]
+                gce = self._gc[ckey] = (Gc, bool(np.isfinite(Gc).all()))
+            Gc, gc_finite = gce
             hu_t, hl_t = self._hu_col, self._hl_col
-            with np.errstate(invalid="ignore"):
+            # a finite total means a finite G zr (an inf or NaN in G or zr makes the gemv's
+            # rows inf or NaN), row bounds without NaN, hu_tol > -inf and hl_tol < inf, and
+            # 0/1 candidates: with a finite Gc no operation below can be invalid (inf - inf,
+            # 0 inf), and the errstate context (~2 us) is only entered otherwise
+            with (_NO_ERRSTATE if gc_finite and math.isfinite(total)
+                  else np.errstate(invalid="ignore")):
                 for _ in range(2 * cand.size):
-                    d = 1.0 - 2.0 * zr[cand]
-                    gn = gz[:, None] + Gc * d[None, :]
+                    d = _ONE - _TWO * zr[cand]
+                    gn = gz[:, None] + Gc * d  # d broadcast along the rows
                     # (max(gn - hu, 0) + max(hl - gn, 0)).sum(axis=0), in place
                     va = gn - hu_t
-                    np.maximum(va, 0.0, out=va)
+                    np.maximum(va, _ZERO, out=va)
                     vb = hl_t - gn
-                    np.maximum(vb, 0.0, out=vb)
+                    np.maximum(vb, _ZERO, out=vb)
                     va += vb
                     vn = np.add.reduce(va, axis=0)
                     k = int(vn.argmin())
@@ -215,10 +246,16 @@ class Search:
         deviation farthest from the grid.
         """
         frac = None
-        if self._int.size:
-            zi = z[self._int]
-            free = lb[self._int] < ub[self._int]
-            frac = np.abs(zi - zi.round())
+        ints = self._int
+        if ints.size:
+            zround = self._zround
+            if zround is not None and zround[0] is z:  # rounded by _candidate
+                zi, zir = zround[1], zround[2]
+            else:
+                zi = z[ints]
+                zir = zi.round()
+            free = lb[ints] < ub[ints]
+            frac = np.abs(zi - zir)
             frac[~free] = 0.0
             idx = (frac > self.int_tol).nonzero()[0]
             vr = self._violated_rows() if idx.size > 1 else None
@@ -226,14 +263,15 @@ class Search:
                 # prefer the fractional integers that enter a row the rounded (repaired)
                 # relaxation violates: the others can be read off the rest of the point
                 if self._int_nz is None:
-                    self._int_nz = (self.problem.G[:, self._int] != 0.0).astype(float)
+                    self._int_nz = (self.problem.G[:, ints] != 0.0).astype(float)
                 # how many violated rows each enters (exact 0/1 counts)
                 inv = vr.astype(float).dot(self._int_nz)[idx] > 0.0
                 if np.count_nonzero(inv):
                     idx = idx[inv]
             if idx.size:
                 j = int(idx[0]) if self.branching == "first" else int(idx[np.argmax(frac[idx])])
-                return int(self._int[j]), math.floor(zi[j]), math.floor(zi[j]) + 1.0
+                fl = math.floor(zi[j])
+                return int(ints[j]), fl, fl + 1.0
         if self._ev is not None:
             branch = self._select_event(z, lb, ub)
             if branch[0] >= 0:
@@ -241,8 +279,9 @@ class Search:
         if frac is not None:
             j = int(frac.argmax())
             if frac[j] > 1e-9:
-                zi = z[self._int]
-                return int(self._int[j]), math.floor(zi[j]), math.floor(zi[j]) + 1.0
+                zi = z[ints]
+                fl = math.floor(zi[j])
+                return int(ints[j]), fl, fl + 1.0
         return -1, 0.0, 0.0
 
     # -- the search ------------------------------------------------------------------------
@@ -317,7 +356,7 @@ class Search:
                 if objr <= obj_p + abs_gap + rel_gap * abs(objr):
                     continue  # the node is solved (its relaxation's solution is integral)
             j = -1
-            if self._ev is not None and self._free_bin.size and (
+            if self._ev is not None and self._free_binaries().size and (
                     zr is not None or self._candidate(z, lb, ub, snap_events=False) is not None):
                 # the relaxation's optimum is attained (or nearly, with the events snapped)
                 # with integral (repaired, cost-free) binaries: branch on the events
