@@ -302,6 +302,76 @@ def test_daqp_infeasible_verdict_is_confirmed_by_piqp() -> None:
     assert np.allclose(ok.x, [0.5, 0.5], atol=1e-7)
 
 
+class _CopyingDAQP:
+    """A DAQP wrapper that copies what it is given (``reuse_x``: returns one output buffer)."""
+
+    def __init__(self, reuse_x: bool = False):
+        import daqp
+
+        self._daqp, self._reuse = daqp, reuse_x
+
+    def Model(self):  # noqa: N802 - the module attribute it stands in for
+        daqp, reuse = self._daqp, self._reuse
+
+        class Model:
+            def __init__(self):
+                self.m, self.x = daqp.Model(), None
+
+            def setup(self, H, f, A, bu, bl, sense):
+                return self.m.setup(H, f, A, bu.copy(), bl.copy(), sense.copy())
+
+            def update(self, **kw):
+                return self.m.update(**{k: v.copy() for k, v in kw.items()})
+
+            def solve(self):
+                x, fval, flag, info = self.m.solve()
+                if reuse:
+                    if self.x is None:
+                        self.x = x
+                    self.x[:] = x
+                    x = self.x
+                return x, fval, flag, info
+
+        return Model()
+
+
+@pytest.mark.skipif(not NODE_SOLVERS["daqp"].available(), reason="daqp not installed")
+def test_daqp_lean_path_is_checked_and_its_fallback_is_the_same_search() -> None:
+    """DAQPNodes skips passing ``blower`` again and copying x only where the installed
+    wrapper holds its input buffers and returns fresh solutions; otherwise it passes and
+    copies everything, with the same results (a persistent search over real ticks)."""
+    import daqp
+
+    from cosim.solvers.nodes import DAQPNodes, _daqp_shares_buffers
+
+    assert _daqp_shares_buffers(_CopyingDAQP()) is False
+    assert _daqp_shares_buffers(_CopyingDAQP(reuse_x=True)) is False
+    lean = _daqp_shares_buffers(daqp)
+    results = {}
+    for shared in (lean, False):
+        orig = DAQPNodes.__init__
+
+        def init(self, *a, _orig=orig, _shared=shared, **k):
+            _orig(self, *a, **k)
+            self._shared = _shared
+
+        DAQPNodes.__init__ = init
+        try:
+            out, bbs = [], {}
+            for mld, case, _ in _small_instances(3, 12, 7):
+                apply_case(mld, case)
+                if id(mld) not in bbs:  # one persistent search per vehicle, as in a run
+                    bbs[id(mld)] = BranchAndBound(mld.qp, node_solver="daqp")
+                r = bbs[id(mld)].solve()
+                out.append((r.status, r.objective, r.nodes, r.qp_solves,
+                            None if r.x is None else r.x.tobytes()))
+        finally:
+            DAQPNodes.__init__ = orig
+        results[shared] = out
+    assert results[lean] == results[False]
+    assert any(nodes > 1 for _, _, nodes, _, _ in results[False])  # some ticks branch
+
+
 def _scip_job(miqp: MIQP) -> dict:
     # SCIP stops on a node limit, not a wall-clock limit, so which instances it proves optimal
     # does not depend on the machine's load (the time limit is only a safety net)

@@ -277,6 +277,8 @@ class DAQPNodes:
         self._bu_x, self._bl_x = self._bu[:n], self._bl[:n]
         self._bu_g, self._bl_g = self._bu[n:n + m], self._bl[n:n + m]
         self._bu_e, self._bl_e = self._bu[n + m:], self._bl[n + m:]
+        # the two wrapper behaviours the lean update path relies on, checked on this install
+        self._shared = _daqp_shares_buffers(daqp)
 
     @staticmethod
     def available() -> bool:
@@ -307,12 +309,14 @@ class DAQPNodes:
             self.model.setup(self._H, p.c, self._Acat, self._bu, self._bl, self._sense)
             self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
             self._setup = True
-        else:
+        elif self._shared:
             # the model holds ``_bu``, ``_bl`` (and ``_Acat``) themselves: the row bounds just
             # written are read by the next update; a new H, f or A recomputes DAQP's bound
             # terms from them anyway (the same C work as passing them again), and every solve
             # writes its node's variable bounds and updates the bounds before solving
             self.model.update(H=self._H, f=p.c, A=self._Acat)
+        else:
+            self.model.update(H=self._H, f=p.c, A=self._Acat, bupper=self._bu, blower=self._bl)
         self.stale = False
 
     def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, float]:
@@ -325,13 +329,42 @@ class DAQPNodes:
         # the previous solve's active set (of another node or tick), which left it on wrong node
         # solutions (5,000-node ticks that a fresh model solves at the root). The model holds
         # ``_bl`` itself (set up with it): ``bupper`` alone sets the same update flag
-        self.model.update(bupper=self._bu, sense=self._sense)
-        x, _, flag, _ = self.model.solve()  # x: a fresh array (the model returns a copy)
+        if self._shared:
+            self.model.update(bupper=self._bu, sense=self._sense)
+        else:
+            self.model.update(bupper=self._bu, blower=self._bl, sense=self._sense)
+        x, _, flag, _ = self.model.solve()  # x: a fresh array where _shared (checked)
         if flag >= 1:
-            return OK, x, _INF
+            return OK, (x if self._shared else x.copy()), _INF
         if flag == -1:
             return INFEASIBLE, None, _INF
         return FAILED, None, _INF
+
+
+def _daqp_shares_buffers(daqp: Any) -> bool:
+    """Whether this DAQP wrapper keeps reading the bound arrays a model was set up with
+    (contiguous float64 arrays are held, not copied) and returns a fresh solution array
+    per solve: :class:`DAQPNodes` then skips passing ``blower`` again and copying ``x``.
+
+    Checked on a one-variable QP (``min x^2 / 2``, ``5 <= x <= 10`` as a row) with its own
+    model: the row's lower bound raised to 7 in place, only ``bupper`` passed again. Both
+    are behaviours of daqp 0.11's ``Model``, not documented API: a wrapper that copies its
+    inputs or reuses its output buffer gets the path that passes and copies everything.
+    """
+    try:
+        bu = np.array([10.0, 10.0])
+        bl = np.array([-10.0, 5.0])
+        sense = np.zeros(2, dtype=np.int32)
+        model = daqp.Model()
+        model.setup(np.ones((1, 1)), np.zeros(1), np.ones((1, 1)), bu, bl, sense)
+        x1, _, f1, _ = model.solve()
+        bl[1] = 7.0
+        model.update(bupper=bu, sense=sense)
+        x2, _, f2, _ = model.solve()
+        return bool(f1 >= 1 and f2 >= 1 and x2 is not x1 and abs(float(x1[0]) - 5.0) < 1e-9
+                    and abs(float(x2[0]) - 7.0) < 1e-9)
+    except Exception:  # any surprise: the path that passes and copies everything
+        return False
 
 
 NODE_SOLVERS: Mapping[str, type[NodeSolver]] = MappingProxyType({
