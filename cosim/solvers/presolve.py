@@ -27,6 +27,16 @@ from .problem import EventBlock, NodeProblem
 __all__ = ["root_box", "split_rows", "RowSplit", "Reduction", "snap_to_grid"]
 
 _INF = math.inf
+_ONES = np.ones(0)
+
+
+def _ones(n: int) -> np.ndarray:
+    """A read-only vector of n ones (a view of a cached, grown-on-demand buffer)."""
+    global _ONES
+    if _ONES.size < n:
+        _ONES = np.ones(max(n, 2 * _ONES.size))
+        _ONES.flags.writeable = False
+    return _ONES[:n]
 
 
 def snap_to_grid(grid: np.ndarray, lb: np.ndarray, ub: np.ndarray, idx: np.ndarray) -> bool:
@@ -152,20 +162,23 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float,
     # rows: constant (checked, dropped), single-variable (bounds) or kept
     G = p.G
     off = G[:, fix].dot(xf)  # the gemv of ``G[:, fix] @ xf`` (same bits)
-    # nonzeros per row among the free columns: the 0/1 pattern times the 0/1 free mask (exact)
+    # nonzeros per row among the free columns: the free columns' 0/1 pattern times ones (an
+    # exact count), in the first columns of the scratch (Fortran order: a contiguous block)
     if work is None:
         work = np.empty(G.shape, order="F")
-    work[...] = G != 0.0  # (a cast copy is cheaper than a float-output comparison)
-    nnz = work.dot(notfixed.astype(float))
-    active = np.isfinite(p.hl) | np.isfinite(p.hu)
+    wf = work[:, :free.size]
+    wf[...] = G[:, free] != 0.0  # (a cast copy is cheaper than a float-output comparison)
+    nnz = wf.dot(_ones(free.size))
+    hl, hu = p.hl, p.hu
+    active = np.isfinite(hl) | np.isfinite(hu)
     np.multiply(nnz, active, out=nnz)  # rows without a finite bound: dropped
     const_rows = active & (nnz == 0.0)
-    if np.count_nonzero(const_rows):
-        o = off[const_rows]
-        hu_c, hl_c = p.hu[const_rows], p.hl[const_rows]
-        # within [hl, hu] implies within the widened bounds (tol >= 0): the widened test only
-        # otherwise
-        if tol < 0.0 or np.count_nonzero(o > hu_c) or np.count_nonzero(o < hl_c):
+    # within [hl, hu] implies within the widened bounds (tol >= 0): the widened test only
+    # otherwise (the plain test on every row, masked: no gathers in the common case)
+    if tol < 0.0 or np.count_nonzero(const_rows & ((off > hu) | (off < hl))):
+        if np.count_nonzero(const_rows):
+            o = off[const_rows]
+            hu_c, hl_c = hu[const_rows], hl[const_rows]
             with np.errstate(invalid="ignore"):
                 bad = ((o > hu_c + tol * (1 + np.abs(hu_c)))
                        | (o < hl_c - tol * (1 + np.abs(hl_c))))
