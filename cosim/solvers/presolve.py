@@ -334,9 +334,10 @@ class Reduction:
         if brows.size:
             # in the grouped order of the bound rows (border)
             bs = self.brows_s
-            coef = Gf.take(self.bcoef_s)
-            offb = off.take(bs)
-            hl_b, hu_b = p.hl.take(bs), p.hu.take(bs)
+            # (fancy indexing: the same gathers as take, with less call overhead)
+            coef = Gf[self.bcoef_s]
+            offb = off[bs]
+            hl_b, hu_b = p.hl[bs], p.hu[bs]
             with np.errstate(invalid="ignore"):
                 if self.bint_any:
                     bt = self.bint_tol_s
