@@ -398,7 +398,7 @@ class FollowerMLD:
             theta[self._s_mu] = ref_b.v_mps[: N + 1]
             # written straight into sigma (the same float64 values), zeroed if all are 0
             sigma[:] = ref_b.v_std_mps[:Gn]
-            events_active = bool(_any(sigma > 0.0))
+            events_active = bool(np.count_nonzero(sigma > 0.0))  # (cheaper than any())
             self._sigma_zero = False
         else:
             theta[TH_XP0] = 0.0
