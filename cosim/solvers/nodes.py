@@ -40,6 +40,8 @@ _INF = math.inf
 # conversion in every ufunc call (~0.3 us each)
 _BIG = np.array(1e30)
 _NEG_BIG = np.array(-1e30)
+_BIG.setflags(write=False)
+_NEG_BIG.setflags(write=False)
 
 
 class NodeSolver(Protocol):

@@ -17,6 +17,7 @@ import numpy as np
 __all__ = ["EventBlock", "NodeProblem", "BnBResult"]
 
 _HALF = np.array(0.5)  # 0.5 as a 0-d float64 array: the same product, no conversion per call
+_HALF.setflags(write=False)
 
 
 @dataclass(slots=True)

@@ -31,6 +31,9 @@ _NO_ERRSTATE = contextlib.nullcontext()
 _ZERO = np.array(0.0)
 _ONE = np.array(1.0)
 _TWO = np.array(2.0)
+for _c in (_ZERO, _ONE, _TWO):
+    _c.setflags(write=False)
+del _c
 
 
 class Search:
