@@ -44,8 +44,6 @@ _LOG_2PI = math.log(2.0 * math.pi)
 _sum = np.add.reduce
 _EXP_SCALE2 = np.array([-2.0, 2.0])
 _EXP_SCALE3 = np.array([-2.0, 2.0, 2.0])
-_EXP_SCALE2.setflags(write=False)
-_EXP_SCALE3.setflags(write=False)
 for _a in (_EXP_SCALE2, _EXP_SCALE3):
     _a.setflags(write=False)
 

@@ -251,6 +251,14 @@ def _dot2(a: float, b: float) -> float:
     return (a + b) + 0.0
 
 
+def _step_in_box(x: float, a: float, d: float, lo: float, hi: float) -> float:
+    """``x + a d`` clipped into ``[lo, hi]`` in Python floats, as the batch form's
+    ``np.minimum(np.maximum(x + a d, lo), hi)`` (a NaN stays NaN)."""
+    t = x + a * d
+    t = t if t > lo or t != t else lo
+    return t if t < hi or t != t else hi
+
+
 def _max_step2(
     x0: float, x1: float, d0: float, d1: float, lo0: float, lo1: float, hi0: float, hi1: float
 ) -> float:
@@ -606,12 +614,8 @@ class _CG:
             xo0, xo1 = x[r].tolist()
             d0, d1 = d[r].tolist()
             a = a_t.item(r)
-            t0 = xo0 + a * d0
-            t0 = t0 if t0 > lo0 or t0 != t0 else lo0
-            t0 = t0 if t0 < hi0 or t0 != t0 else hi0
-            t1 = xo1 + a * d1
-            t1 = t1 if t1 > lo1 or t1 != t1 else lo1
-            t1 = t1 if t1 < hi1 or t1 != t1 else hi1
+            t0 = _step_in_box(xo0, a, d0, lo0, hi0)
+            t1 = _step_in_box(xo1, a, d1, lo1, hi1)
             xt[r] = (t0, t1)
             trial.append((r, xo0, xo1, d0, d1, a, t0, t1))
         ft, gt = self.fun(xt, run)
@@ -651,12 +655,8 @@ class _CG:
                         newdir.append(r)
                     continue
                 # the best point found, the low end
-                xn0 = xo0 + a1 * d0
-                xn0 = xn0 if xn0 > lo0 or xn0 != xn0 else lo0
-                xn0 = xn0 if xn0 < hi0 or xn0 != xn0 else hi0
-                xn1 = xo1 + a1 * d1
-                xn1 = xn1 if xn1 > lo1 or xn1 != xn1 else lo1
-                xn1 = xn1 if xn1 < hi1 or xn1 != xn1 else hi1
+                xn0 = _step_in_box(xo0, a1, d0, lo0, hi0)
+                xn1 = _step_in_box(xo1, a1, d1, lo1, hi1)
                 gn0, gn1 = lo_g[r].tolist()
                 wolfe = False
             go0, go1 = self.g[r].tolist()

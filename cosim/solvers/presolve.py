@@ -27,16 +27,6 @@ from .problem import EventBlock, NodeProblem
 __all__ = ["root_box", "split_rows", "RowSplit", "Reduction", "snap_to_grid"]
 
 _INF = math.inf
-_ONES = np.ones(0)
-
-
-def _ones(n: int) -> np.ndarray:
-    """A read-only vector of n ones (a view of a cached, grown-on-demand buffer)."""
-    global _ONES
-    if _ONES.size < n:
-        _ONES = np.ones(max(n, 2 * _ONES.size))
-        _ONES.flags.writeable = False
-    return _ONES[:n]
 
 
 def snap_to_grid(grid: np.ndarray, lb: np.ndarray, ub: np.ndarray, idx: np.ndarray) -> bool:
@@ -168,7 +158,7 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float,
         work = np.empty(G.shape, order="F")
     wf = work[:, :free.size]
     wf[...] = G[:, free] != 0.0  # (a cast copy is cheaper than a float-output comparison)
-    nnz = wf.dot(_ones(free.size))
+    nnz = wf.dot(np.ones(free.size))
     hl, hu = p.hl, p.hu
     active = np.isfinite(hl) | np.isfinite(hu)
     np.multiply(nnz, active, out=nnz)  # rows without a finite bound: dropped

@@ -281,8 +281,7 @@ class Search:
                 return branch
         if frac is not None:
             j = int(frac.argmax())
-            if frac[j] > 1e-9:
-                zi = z[ints]
+            if frac[j] > 1e-9:  # (zi: z[ints], from above)
                 fl = math.floor(zi[j])
                 return int(ints[j]), fl, fl + 1.0
         return -1, 0.0, 0.0
