@@ -151,6 +151,11 @@ class Simulation:
                  else in_nb[i] for i in range(n)]
         self.gp_fits = GPFits(sc.gp, self.ts)
         controllers = [make_controller(sc, i, known[i], self.profile) for i in range(n)]
+        # a sender's GP is fitted only when it can be used: a receiver of its beacons builds
+        # predicted beliefs, or the predictions (every receiver's GP forecasts) are recorded
+        fits_gp = [sc.output.predictions
+                   or any(controllers[lk.receiver].belief_mode == "predict"
+                          for lk in self.out_links[i]) for i in range(n)]
         self.vehicles = [
             Vehicle(vehicle=i, sensor=make_sensor(sc, self.plant, i,
                                                   self._stream("sensor", i)),
@@ -158,7 +163,8 @@ class Simulation:
                                         length_m=pl.length_m,
                                         speed_noise_std_mps=sc.sensor.range_rate_noise_std_mps),
                     controller=controllers[i],
-                    sender=Sender(i, self.horizon, self.ts, v0, self.gp_fits))
+                    sender=Sender(i, self.horizon, self.ts, v0, self.gp_fits,
+                                  fits_gp=fits_gp[i]))
             for i in range(n)]
         self.recorder = Recorder(self.n_ticks, n, [(lk.sender, lk.receiver) for lk in self.links],
                                  predictions=sc.output.predictions)
@@ -211,7 +217,8 @@ class Simulation:
                 t += self._quantise(jitter.random() * jitter_us)
             if t >= self.duration_us:
                 return
-            self.gp_fits.schedule(t, veh.sender)
+            if veh.sender.fits_gp:
+                self.gp_fits.schedule(t, veh.sender)
             yield PhasedTimeout(env, t - env.now, BEACON)
             self._beacon(env, veh)
             k += 1

@@ -390,7 +390,8 @@ def _metrics() -> tuple[Metric, ...]:
                lambda d, i: tr(d).nodes[:, i].mean(), lambda d: tr(d).nodes[:, F].mean()),
         Metric("max_nodes", "", "most branch-and-bound nodes in a tick",
                lambda d, i: tr(d).nodes[:, i].max(), lambda d: tr(d).nodes[:, F].max()),
-        Metric("gp_fits", "", "GP fits in the run", None, lambda d: tr(d).gp_fits),
+        Metric("gp_fits", "", "GP fits in the run (only senders whose GP a receiver can use "
+               "fit one)", None, lambda d: tr(d).gp_fits),
         Metric("gp_fit_failures", "", "fits that fell back to the previous parameters", None,
                lambda d: tr(d).gp_failures),
         # -- group "safety" (output.safety_metrics = true), after every core metric ----------

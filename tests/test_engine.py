@@ -138,6 +138,31 @@ def test_the_belief_mode_is_the_controllers_declaration():
     assert all(v.estimator.mode == v.controller.belief_mode for v in used.vehicles)
 
 
+def test_a_gp_is_fitted_only_where_a_receiver_can_use_it():
+    """The linear baseline holds packets: its senders fit no GP and its packets carry none,
+    while every other output is that of fitting them; beliefs (use_beliefs), recorded
+    predictions and the SMPC fit every beaconing vehicle's GP (10 Hz; the last vehicle
+    beacons only when predictions are recorded)."""
+    from cosim.engine import Simulation
+
+    held = Simulation(linear(duration_s=2.0))
+    assert not any(v.sender.fits_gp for v in held.vehicles)
+    res = held.run()
+    assert res.gp_fits == 0
+    pkts = [p for v in held.vehicles for p in v.estimator.table.latest.values()]
+    assert pkts and not any(p.has_gp for p in pkts)
+    for over, senders in (({"controller.linear.use_beliefs": True}, 9),
+                          ({"output.predictions": True}, 10), ({"controller.name": "smpc"}, 9)):
+        sim = Simulation(linear(duration_s=2.0, **over))
+        assert sim.run().gp_fits == 2 * 10 * senders, over
+        assert all(p.has_gp for v in sim.vehicles for p in v.estimator.table.latest.values()
+                   if p.seq >= 0)
+    # the fits' absence changes nothing a hold-mode receiver sees
+    on = cosim.run(linear(duration_s=10.0, **{"channel.per": 0.5}))
+    off = cosim.run(linear(duration_s=10.0, **{"channel.per": 0.5, "gp.enabled": False}))
+    assert on.timeseries.equals(off.timeseries)
+
+
 def test_the_linear_baseline_drives_differently_with_beliefs_and_the_range_sensor():
     # the sensor replaces the belief's gap and speed; use_beliefs must still matter: the
     # feed-forward is then the input the belief predicts (a no-op before 2026-12-23)

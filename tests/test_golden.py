@@ -7,14 +7,17 @@ bit-identical. The cases run with the first reading's settings
 collisions, ...), so the hashes keep holding after the defaults changed (issue 11): the old
 options reproduce the old outputs. The cases cover PER 0 / 0.5, r = 1 / 9, the SMPC and the
 linear baseline, a Gilbert-Elliott channel with uniform latency and the C-V2X IPG chain,
-predictions on. One deliberate re-record since: ``linear_ipg_r2`` (2026-12-23), when
+predictions on. Two deliberate re-records since: ``linear_ipg_r2`` (2026-12-23), when
 ``controller.linear.use_beliefs = true`` began to take the feed-forward from the belief's
-prediction instead of the last packet (every other case unchanged).
+prediction instead of the last packet (every other case unchanged); and ``metrics.csv`` of
+``linear_per0_r1`` and ``linear_per05_r9`` (2026-12-23), whose ``gp_fits`` went from 2,700 to 0
+when senders whose GP no receiver can use stopped fitting one (every other byte unchanged).
 
 Bit identity holds for one set of numerical libraries: when the installed numpy, scipy, piqp,
 simpy or pandas differ from the recorded ones the test is skipped (saying which), because a
 different BLAS or solver build may change the last bits. Re-record deliberately, after checking
-why outputs changed: ``python tests/test_golden.py --record``.
+why outputs changed: ``PYTHONPATH=. python tests/test_golden.py --record`` (from the
+repository root).
 """
 
 from __future__ import annotations
@@ -79,7 +82,7 @@ def test_outputs_are_byte_identical_to_the_recorded_ones(name, tmp_path):
     assert case_hashes(name, tmp_path) == rec["cases"][name]
 
 
-if __name__ == "__main__":  # python tests/test_golden.py --record
+if __name__ == "__main__":  # PYTHONPATH=. python tests/test_golden.py --record
     if sys.argv[1:] != ["--record"]:
         sys.exit("usage: python tests/test_golden.py --record")
     import tempfile

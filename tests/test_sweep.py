@@ -664,6 +664,18 @@ def test_the_component_benchmark_times_every_part_and_removes_its_wrappers():
     assert rows["GP fits"]["calls"] == 20 and rows["leader MPC"]["calls"] == 20
     assert rows["branch-and-bound"]["total_s"] <= rows["SMPC tick"]["total_s"]
     assert "| · · branch-and-bound |" in report_markdown(res)
+    # the compiled solvers' calls are timed through proxies, and the classes restored after
+    import daqp
+    import piqp
+
+    from cosim.bench.study import SOLVER_CLASSES
+    assert all(isinstance(getattr({"daqp": daqp, "piqp": piqp}[m], n), type)
+               for m, n in SOLVER_CLASSES)
+    c = res["components"]
+    # at least a setup and a solve per DAQP node solve, and the leader's 20 PIQP solves
+    assert c["solver_calls"] >= 2 * rows["DAQP node solves (bounds update + solve)"]["calls"] + 20
+    assert 0.0 < c["solver_s"] < c["wall_s"]
+    assert "inside the compiled QP solvers' calls" in report_markdown(res)
 
 
 # -- replicas of seed-independent runs ----------------------------------------------------------

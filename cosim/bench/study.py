@@ -20,7 +20,9 @@ Rows (each measured in this benchmark's processes; timings never go in tests):
   the same process): the wall time spent in each named part of the simulator (wall-clock
   wrappers around the functions for this run only, ~0.3 us per call; nested parts are inside
   their parents' time), as a share of the run: where the time goes, without a profiler's
-  distortion of many small calls.
+  distortion of many small calls. Also the time inside the compiled QP solvers' own calls
+  (every method call of a DAQP or PIQP instance made during the run, the leader's included):
+  the part of a run that no change to the interpreted code can remove.
 * **Schedule** (no run): the makespan of a recorded study on ``jobs`` workers, its runs submitted
   in run-id order vs longest first, simulated from a runs table's recorded wall times
   (``schedule=<runs.csv>``).
@@ -35,6 +37,7 @@ lever against the defaults.
 from __future__ import annotations
 
 import heapq
+import importlib
 import json
 import os
 import platform
@@ -64,6 +67,8 @@ COMPONENTS = (
     ("presolve row split", "cosim.solvers.bnb", "split_rows", 3),
     ("reduced problem fill", "cosim.solvers.presolve", "Reduction.fill", 3),
     ("search", "cosim.solvers.search", "Search.run", 3),
+    ("DAQP node solves (bounds update + solve)", "cosim.solvers.nodes", "DAQPNodes.solve", 4),
+    ("DAQP data refresh (per tick)", "cosim.solvers.nodes", "DAQPNodes._refresh", 5),
     ("PIQP node solves (bounds update + solve)", "cosim.solvers.nodes", "PIQPNodes.solve", 4),
     ("PIQP data refresh (per tick)", "cosim.solvers.nodes", "PIQPNodes._refresh", 5),
     ("rounding and repair", "cosim.solvers.search", "Search._candidate", 4),
@@ -197,6 +202,47 @@ def component_target(module: str, path: str) -> tuple[Any, str]:
     return owner, name
 
 
+SOLVER_CLASSES = (("daqp", "Model"), ("piqp", "DenseSolver"), ("piqp", "SparseSolver"))
+"""The compiled QP solvers' classes whose instances :func:`_components` times (every method
+call of an instance made during the run: setup, update, solve)."""
+
+
+class _TimedSolver:
+    """A solver instance whose method calls add their wall time to ``acc`` ([seconds, calls]);
+    attributes are read and written through."""
+
+    __slots__ = ("_obj", "_acc")
+
+    def __init__(self, obj: Any, acc: list):
+        object.__setattr__(self, "_obj", obj)
+        object.__setattr__(self, "_acc", acc)
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._obj, name)
+        if not callable(attr):
+            return attr
+        acc = self._acc
+        pc = time.perf_counter
+
+        def call(*a, **k):
+            t0 = pc()
+            try:
+                return attr(*a, **k)
+            finally:
+                acc[0] += pc() - t0
+                acc[1] += 1
+        return call
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self._obj, name, value)
+
+
+def _timed_class(cls: type, acc: list):
+    def make(*a, **k):
+        return _TimedSolver(cls(*a, **k), acc)
+    return make
+
+
 def _components(extra: dict[str, Any]) -> dict[str, Any]:
     """Wall time per named part of one run (see the module docstring), wrappers removed after."""
     from ..config import Scenario
@@ -220,12 +266,21 @@ def _components(extra: dict[str, Any]) -> dict[str, Any]:
                 calls[i] += 1
         return wrapper
 
+    solver = [0.0, 0]
     try:
         for i, (_, module, path, _) in enumerate(COMPONENTS):
             owner, name = component_target(module, path)
             fn = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
             undo.append((owner, name, fn))
             setattr(owner, name, timed(fn, i))
+        for module, name in SOLVER_CLASSES:
+            try:
+                owner = importlib.import_module(module)
+            except ImportError:  # pragma: no cover - an optional solver not installed
+                continue
+            cls = getattr(owner, name)
+            undo.append((owner, name, cls))
+            setattr(owner, name, _timed_class(cls, solver))
         t0 = pc()
         run(sc)
         wall = pc() - t0
@@ -235,7 +290,8 @@ def _components(extra: dict[str, Any]) -> dict[str, Any]:
     rows = [{"part": label, "depth": depth, "total_s": totals[i], "calls": calls[i],
              "share": totals[i] / wall, "us_per_call": 1e6 * totals[i] / max(calls[i], 1)}
             for i, (label, _, _, depth) in enumerate(COMPONENTS)]
-    return {"overrides": ov, "wall_s": wall, "rows": rows}
+    return {"overrides": ov, "wall_s": wall, "rows": rows, "solver_s": solver[0],
+            "solver_calls": solver[1], "solver_share": solver[0] / wall}
 
 
 def _schedule(path: str, jobs: int) -> dict[str, Any]:
@@ -336,6 +392,12 @@ def report_markdown(result: dict) -> str:
             pad = "· " * r["depth"]
             lines.append(f"| {pad}{r['part']} | {r['share']:.1%} | {r['total_s']:.3f} | "
                          f"{r['calls']} | {r['us_per_call']:.1f} |")
+        if "solver_s" in c:
+            n = max(c["solver_calls"], 1)
+            lines.append(f"| inside the compiled QP solvers' calls (DAQP, PIQP: setup, "
+                         f"update, solve; all controllers) | {c['solver_share']:.1%} | "
+                         f"{c['solver_s']:.3f} | {c['solver_calls']} | "
+                         f"{1e6 * c['solver_s'] / n:.1f} |")
         lines.append("")
     sc = result.get("schedule")
     if sc:

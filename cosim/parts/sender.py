@@ -5,6 +5,11 @@ last ticks, the plan of the last tick, the sequence number, and the vehicle's Ga
 fit. GP fits are due at every beacon; :class:`GPFits` fits every vehicle beaconing at the same
 instant in one batched call (the fits are row-wise bit for bit, so the batch's composition never
 changes a vehicle's fit).
+
+A sender whose GP nobody can use (``fits_gp = False``: no receiver of its beacons predicts with
+beliefs, e.g. the linear baseline's ``hold`` mode, and no predictions are recorded) fits none:
+its packets carry no GP, as with ``gp.enabled = false``, and every other sender's fits are
+unchanged (row-wise bit for bit).
 """
 
 from __future__ import annotations
@@ -111,21 +116,26 @@ class Sender:
         Initial speed (the speed samples before t = 0).
     gp_fits : GPFits
         The platoon's GP fits (this sender's fit is one of its rows).
+    fits_gp : bool
+        Whether the sender fits (and broadcasts) its GP when the GP is enabled; False for a
+        sender whose GP no receiver can use: its packets then carry none.
     """
 
     def __init__(self, vehicle: int, horizon_steps: int, step_s: float, v0_mps: float,
-                 gp_fits: GPFits):
+                 gp_fits: GPFits, fits_gp: bool = True):
         self.vehicle = int(vehicle)
         self.horizon = int(horizon_steps)
         self.step_s = float(step_s)
         self.gp_fits = gp_fits
+        self.fits_gp = bool(fits_gp) and gp_fits.enabled
         self.n_samples = int(gp_fits.cfg.samples)
         self.samples = readonly(np.full(self.n_samples, float(v0_mps)))
         self.plan: tuple[np.ndarray, ...] = ()
         self.last_tick_us = 0
         self.u_mps2 = 0.0
         self.seq = 0
-        self.gp_params = gp_fits.initial_params()
+        self.gp_params = (gp_fits.initial_params() if self.fits_gp
+                          else (float("nan"),) * 3)
         self.gp_model = None
         self.gp_fitted_at_us = -1
 
@@ -161,7 +171,7 @@ class Sender:
     def beacon(self, now_us: int, x_m: float, v_mps: float, a_mps2: float) -> Beacon:
         """The beacon generated at ``now_us`` with the sender's state ``x_m, v_mps, a_mps2``
         (its GP is fitted first, with every other vehicle beaconing at this instant)."""
-        if self.gp_fitted_at_us != now_us:
+        if self.fits_gp and self.gp_fitted_at_us != now_us:
             self.gp_fits.fit_due(now_us)
         plan = self.plan
         g = self.gp_params
