@@ -82,8 +82,9 @@ def test_beliefs_switch_between_plan_and_gp_at_per_05_nine_look_ahead():
 
 
 def test_the_beacons_cached_model_equals_the_rebuilt_one():
+    # (beliefs on: a hold-mode platoon fits no GP, its packets carry none)
     sc = cosim.Scenario().with_overrides({"controller.name": "linear", "duration_s": 3.0,
-                                          "topology.r": 2})
+                                          "topology.r": 2, "controller.linear.use_beliefs": True})
     from cosim.engine import Simulation
 
     sim = Simulation(sc)
