@@ -217,8 +217,7 @@ class Simulation:
                 t += self._quantise(jitter.random() * jitter_us)
             if t >= self.duration_us:
                 return
-            if veh.sender.fits_gp:
-                self.gp_fits.schedule(t, veh.sender)
+            self.gp_fits.schedule(t, veh.sender)
             yield PhasedTimeout(env, t - env.now, BEACON)
             self._beacon(env, veh)
             k += 1

@@ -594,6 +594,18 @@ class _CG:
         self.force_sd[r] = not wolfe  # not a Wolfe step: restart
         return fo - fn <= self.opts.ftol * (1.0 if 1.0 > u else u)
 
+    def _bracket(self, r: int, a: float, f_t: float, dpt: float, up: bool, g_t: np.ndarray,
+                 a_new: float) -> None:
+        """Row ``r``'s line-search bracket after the trial step ``a`` (objective ``f_t``,
+        directional derivative ``dpt``, gradient ``g_t``): the trial becomes the high end
+        (``up``) or the low end (with its gradient); ``a_new`` is the next trial step."""
+        if up:
+            self.hi[r] = (a, f_t, dpt)
+        else:
+            self.lo[r] = (a, f_t, dpt)
+            self.lo_g[r] = g_t
+        self.a_t[r] = a_new
+
     def _round_rows(self, rows: list[int]) -> None:
         """One round of :meth:`run` when only the ``rows`` run (at most ``_FEW_RUN``, p = 2).
 
@@ -636,12 +648,7 @@ class _CG:
                 up = not armijo or dpt > 0.0
                 a_new, give = _ls_step(a, f_t, dpt, lo[r].tolist(), hi[r].tolist(), up,
                                        self.amax.item(r))  # fmt: skip
-                if up:
-                    hi[r] = (a, f_t, dpt)
-                else:
-                    lo[r] = (a, f_t, dpt)
-                    lo_g[r] = gt[r]
-                a_t[r] = a_new
+                self._bracket(r, a, f_t, dpt, up, gt[r], a_new)
                 if not (give or self.ls_n.item(r) >= max_ls):
                     continue
                 a1, fn, _ = lo[r].tolist()
@@ -699,7 +706,7 @@ class _CG:
             if 1 in pend.tobytes():
                 # the bracket update and the next trial step of each pending row (a few per
                 # round) in Python floats: see _ls_step
-                max_ls, lo_g = opts.max_line_search, self.lo_g
+                max_ls = opts.max_line_search
                 a_l, ft_l, dpt_l, arm_l = a_t.tolist(), ft.tolist(), dpt.tolist(), armijo.tolist()
                 lo_l, hi_l = lo.tolist(), hi.tolist()
                 amax_l, ls_l = self.amax.tolist(), self.ls_n.tolist()
@@ -710,12 +717,7 @@ class _CG:
                     # descending) the new low end
                     up = not arm_l[r] or dp > 0.0
                     a_new, give = _ls_step(at, f_t, dp, lo_l[r], hi_l[r], up, amax_l[r])
-                    if up:
-                        hi[r] = (at, f_t, dp)
-                    else:
-                        lo[r] = (at, f_t, dp)
-                        lo_g[r] = gt[r]
-                    a_t[r] = a_new
+                    self._bracket(r, at, f_t, dp, up, gt[r], a_new)
                     if give or ls_l[r] >= max_ls:
                         if gv is None:
                             gv = np.zeros(a_t.shape[0], dtype=bool)

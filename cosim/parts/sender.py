@@ -65,8 +65,10 @@ class GPFits:
         return (g.gamma_init_s, g.noise_init_mps, g.signal_mps)
 
     def schedule(self, t_us: int, sender: Sender) -> None:
-        """``sender`` beacons at ``t_us``: its fit is due then (fitted with the others due)."""
-        self._due.setdefault(t_us, []).append(sender)
+        """``sender`` beacons at ``t_us``: its fit is due then (fitted with the others due);
+        nothing for a sender that fits no GP."""
+        if sender.fits_gp:
+            self._due.setdefault(t_us, []).append(sender)
 
     def fit_due(self, now_us: int) -> None:
         """Fit every sender due at ``now_us`` in one batch (called by the first of them)."""
