@@ -1,0 +1,202 @@
+"""The state estimator's Kalman filter against references we did not write: a numerical integral
+of the process noise, scipy's discrete algebraic Riccati equation for the steady state, a batch
+weighted least-squares solution of the same linear-Gaussian model, and its statistical
+consistency (NEES / NIS) on simulated truths."""
+
+import numpy as np
+import pytest
+from scipy.integrate import quad_vec
+from scipy.linalg import solve_discrete_are
+
+from cosim.estimation.kalman import (
+    H_POS_SPEED,
+    Forecast,
+    Gaussian,
+    Track,
+    chi2_interval,
+    jerk_process_noise,
+    jerk_transition,
+    nees,
+    predict,
+    update,
+)
+
+Q_JERK = 0.8  # m^2/s^5
+R_READ = np.diag([0.3**2, 0.1**2])
+STEP_US = 100_000
+
+
+def test_process_noise_is_the_integral_of_white_jerk():
+    dt, q = 0.37, 1.7
+    g = np.array([0.0, 0.0, 1.0])
+
+    def integrand(s):
+        f = jerk_transition(dt - s)
+        return q * np.outer(f @ g, f @ g)
+
+    ref, _ = quad_vec(integrand, 0.0, dt)
+    np.testing.assert_allclose(jerk_process_noise(dt, q), ref, rtol=1e-10, atol=1e-14)
+
+
+def test_predict_moves_the_mean_by_the_kinematics_and_the_known_jerk():
+    g = Gaussian.of([10.0, 20.0, -1.0], np.eye(3) * 0.01)
+    dt, j = 0.5, 2.0
+    p = predict(g, dt, 0.0, jerk_in=j)
+    x = 10.0 + 20.0 * dt - 0.5 * dt**2 + j * dt**3 / 6
+    v = 20.0 - dt + j * dt**2 / 2
+    a = -1.0 + j * dt
+    np.testing.assert_allclose(p.mean, [x, v, a], rtol=1e-14)
+    f = jerk_transition(dt)
+    np.testing.assert_allclose(p.cov, f @ g.cov @ f.T, rtol=1e-12)
+
+
+def test_a_stopped_vehicle_does_not_reverse():
+    g = Gaussian.of([0.0, 0.5, -4.0], np.eye(3) * 0.01)
+    p = predict(g, 1.0, Q_JERK, accel_bounds=(-6.0, 2.0))
+    assert p.mean[1] == 0.0 and p.mean[2] == 0.0
+    p = predict(Gaussian.of([0.0, 10.0, -9.0], np.eye(3)), 0.1, Q_JERK, accel_bounds=(-6.0, 2.0))
+    assert p.mean[2] == -6.0
+
+
+def _readings(n, rng, v0=25.0):
+    """A true path driven by white jerk (sampled exactly) and noisy range readings of it."""
+    f = jerk_transition(STEP_US / 1e6)
+    q = jerk_process_noise(STEP_US / 1e6, Q_JERK)
+    lq = np.linalg.cholesky(q)
+    lr = np.linalg.cholesky(R_READ)
+    s = np.array([0.0, v0, 0.0])
+    truth, zs = [], []
+    for _ in range(n):
+        s = f @ s + lq @ rng.standard_normal(3)
+        truth.append(s.copy())
+        zs.append(H_POS_SPEED @ s + lr @ rng.standard_normal(2))
+    return np.array(truth), np.array(zs)
+
+
+def test_steady_state_covariance_solves_the_riccati_equation():
+    rng = np.random.default_rng(1)
+    _, zs = _readings(300, rng)
+    tr = Track(Q_JERK)
+    for i, z in enumerate(zs):
+        tr.add_reading((i + 1) * STEP_US, z, R_READ)
+    prior = tr.estimate(len(zs) * STEP_US + STEP_US)  # the a-priori covariance one step on
+    f = jerk_transition(0.1)
+    p_are = solve_discrete_are(f.T, H_POS_SPEED.T, jerk_process_noise(0.1, Q_JERK), R_READ)
+    np.testing.assert_allclose(prior.cov, p_are, rtol=1e-8)
+
+
+def _batch_last_state(times_s, zs, hs, rs, q, prior_mean, prior_cov):
+    """The last state's mean and covariance by one weighted least-squares solve over every
+    state at once (no recursion): whitened dynamics and measurement residuals stacked."""
+    n = len(times_s)
+    rows, rhs = [], []
+
+    def add(block_cols, mat_list, target, cov):
+        w = np.linalg.inv(np.linalg.cholesky(cov))
+        row = np.zeros((len(target), 3 * n))
+        for c, m in zip(block_cols, mat_list, strict=True):
+            row[:, 3 * c: 3 * c + 3] = w @ m
+        rows.append(row)
+        rhs.append(w @ target)
+
+    add([0], [np.eye(3)], prior_mean, prior_cov)
+    for i in range(n):
+        if i > 0:
+            dt = times_s[i] - times_s[i - 1]
+            f = jerk_transition(dt)
+            add([i, i - 1], [np.eye(3), -f], np.zeros(3), jerk_process_noise(dt, q))
+        add([i], [hs[i]], zs[i], rs[i])
+    a = np.vstack(rows)
+    b = np.concatenate(rhs)
+    info = a.T @ a
+    cov = np.linalg.inv(info)
+    mean = cov @ a.T @ b
+    return mean[-3:], cov[-3:, -3:]
+
+
+def test_filter_equals_the_batch_least_squares_solution():
+    rng = np.random.default_rng(2)
+    times_us = np.cumsum(rng.integers(20_000, 300_000, size=12))
+    _, zs = _readings(12, rng)
+    tr = Track(Q_JERK)
+    hs, rs, zz = [], [], []
+    for k, (t, z) in enumerate(zip(times_us, zs, strict=True)):
+        if k % 4 == 3:  # a packet: the whole state, nearly exact
+            zp = np.array([z[0], z[1], 0.3])
+            rp = np.diag([1e-4, 1e-4, 1e-2])
+            tr.add_packet(int(t), zp, rp, Forecast())
+            hs.append(np.eye(3))
+            rs.append(rp)
+            zz.append(zp)
+        else:
+            tr.add_reading(int(t), z, R_READ)
+            hs.append(H_POS_SPEED)
+            rs.append(R_READ)
+            zz.append(z)
+    est = tr.estimate(int(times_us[-1]))
+    prior_mean = np.array([zz[0][0], zz[0][1], 0.0])
+    mean, cov = _batch_last_state(times_us / 1e6, zz, hs, rs, Q_JERK, prior_mean,
+                                  np.diag([1e6, 1e4, 1e2]))
+    np.testing.assert_allclose(est.mean, mean, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(est.cov, cov, rtol=1e-7, atol=1e-12)
+
+
+def test_a_late_packet_gives_the_in_order_estimate():
+    rng = np.random.default_rng(3)
+    _, zs = _readings(20, rng)
+    pkt_t = 7 * STEP_US + 30_000
+    pkt = (np.array([zs[7][0] + 1.0, zs[7][1], -0.5]), np.diag([1e-4, 1e-4, 1e-3]))
+
+    class Ramp(Forecast):
+        def accel(self, t_us):
+            return -0.5 + 1e-6 * (t_us - pkt_t)
+
+        def speed_var(self, t_us):
+            return 0.01 * max(t_us - pkt_t, 0) / 1e6
+
+    in_order, late = Track(Q_JERK), Track(Q_JERK)
+    for i, z in enumerate(zs):
+        t = (i + 1) * STEP_US
+        if t > pkt_t and not in_order.nis.get((pkt_t, "packet")):
+            in_order.add_packet(pkt_t, *pkt, Ramp())
+        in_order.add_reading(t, z, R_READ)
+        late.add_reading(t, z, R_READ)
+    assert late.add_packet(pkt_t, *pkt, Ramp())  # arrives after 13 later readings
+    a, b = in_order.estimate(21 * STEP_US), late.estimate(21 * STEP_US)
+    np.testing.assert_allclose(b.mean, a.mean, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(b.cov, a.cov, rtol=1e-12, atol=1e-15)
+    # an older packet than one already fused is ignored
+    assert not late.add_packet(pkt_t - 1, *pkt, Ramp())
+
+
+def test_uncertainty_grows_with_age():
+    tr = Track(Q_JERK)
+    tr.add_reading(0, [0.0, 20.0], R_READ)
+    tr.add_reading(STEP_US, [2.0, 20.0], R_READ)
+    stds = [tr.estimate(STEP_US + k * 500_000).std for k in range(6)]
+    for s0, s1 in zip(stds, stds[1:], strict=False):
+        assert np.all(s1 > s0)
+
+
+def test_nees_and_nis_are_consistent_on_a_simulated_truth():
+    rng = np.random.default_rng(4)
+    truth, zs = _readings(3000, rng)
+    tr = Track(Q_JERK, history_s=0.5)
+    nees_v = []
+    for i, z in enumerate(zs):
+        t = (i + 1) * STEP_US
+        tr.add_reading(t, z, R_READ)
+        if i >= 20:
+            nees_v.append(nees(tr.estimate(t), truth[i]))
+    lo, hi = chi2_interval(3)
+    inside = np.mean((np.array(nees_v) >= lo) & (np.array(nees_v) <= hi))
+    assert 0.93 <= inside <= 0.97
+    assert np.mean(nees_v) == pytest.approx(3.0, rel=0.08)
+    nis = np.array([v for (t, _), v in tr.nis.items() if t > 20 * STEP_US])
+    assert np.mean(nis) == pytest.approx(2.0, rel=0.1)
+
+
+def test_update_with_an_exact_measurement_takes_it():
+    g = Gaussian.of([0.0, 10.0, 0.0], np.diag([4.0, 1.0, 1.0]))
+    post, _ = update(g, np.array([1.0, 11.0]), H_POS_SPEED, np.eye(2) * 1e-12)
+    np.testing.assert_allclose(post.mean[:2], [1.0, 11.0], atol=1e-9)
