@@ -200,3 +200,51 @@ def test_update_with_an_exact_measurement_takes_it():
     g = Gaussian.of([0.0, 10.0, 0.0], np.diag([4.0, 1.0, 1.0]))
     post, _ = update(g, np.array([1.0, 11.0]), H_POS_SPEED, np.eye(2) * 1e-12)
     np.testing.assert_allclose(post.mean[:2], [1.0, 11.0], atol=1e-9)
+
+
+# -- the packets' forecasts and the shared packet-only estimates -----------------------------
+
+def _packet(t_gen_us=0, v=20.0, a=-2.0, x=100.0, n=7, gp=True, seq=0):
+    from cosim.network.beacon import Beacon
+
+    plan_v = v + a * 0.1 * np.arange(n + 1)
+    plan_x = x + 0.1 * np.concatenate(([0.0], np.cumsum(plan_v[:-1])))
+    samples = v - a * 0.1 * np.arange(4, -1, -1)
+    return Beacon(sender=3, seq=seq, t_gen_us=t_gen_us, x_m=x, v_mps=v, a_mps2=a, u_mps2=a,
+                  speed_samples_mps=samples, sample_period_s=0.1,
+                  gp_gamma_s=2.0 if gp else np.nan, gp_noise_mps=0.01 if gp else np.nan,
+                  gp_signal_mps=1.0, gp_mean="centred", plan_t_us=t_gen_us, plan_x_m=plan_x,
+                  plan_v_mps=plan_v, plan_a_mps2=np.full(n + 1, a), plan_step_s=0.1)
+
+
+def test_a_packet_forecast_follows_its_plan_then_its_gp():
+    from cosim.estimation.tracks import PacketForecast
+    from cosim.predict import Predictor
+
+    pred = Predictor(7, 0.1, fresh_age_s=0.1)
+    pkt = _packet()
+    fc = PacketForecast(pkt, pred.gp_model)
+    assert fc.accel(350_000) == pytest.approx(-2.0)
+    assert fc.speed_var(600_000) == 0.0 and fc._gp_a is None  # the GP not evaluated
+    mean, std = pred.gp_model(pkt).predict(np.array([1.0, 1.1]))
+    assert fc.accel(1_000_000) == pytest.approx((mean[1] - mean[0]) / 0.1)
+    assert fc.speed_var(1_000_000) == pytest.approx(std[0] ** 2)
+    no_gp = PacketForecast(_packet(gp=False), pred.gp_model)
+    assert no_gp.accel(1_500_000) == 0.0 and no_gp.speed_var(1_500_000) == 0.0
+
+
+def test_packet_estimates_are_shared_and_grow_with_age():
+    from cosim.estimation.tracks import PacketEstimates, PacketForecast, packet_state_cov
+    from cosim.predict import Predictor
+
+    pred = Predictor(7, 0.1, fresh_age_s=0.1)
+    est = PacketEstimates(Q_JERK, packet_state_cov(0.01, 0.01, 0.05), (-6.0, 2.0),
+                          lambda p: PacketForecast(p, pred.gp_model))
+    pkt = _packet()
+    g1 = est.estimate(pkt, 200_000)
+    assert est.estimate(pkt, 200_000) is g1
+    # on the plan the mean follows the plan's constant deceleration exactly
+    assert g1.mean == pytest.approx([100.0 + 20 * 0.2 - 0.04, 19.6, -2.0])
+    stds = [est.estimate(pkt, t).std for t in (200_000, 700_000, 1_500_000, 3_000_000)]
+    for s0, s1 in zip(stds, stds[1:], strict=False):
+        assert np.all(s1 > s0)
