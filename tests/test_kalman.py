@@ -248,3 +248,87 @@ def test_packet_estimates_are_shared_and_grow_with_age():
     stds = [est.estimate(pkt, t).std for t in (200_000, 700_000, 1_500_000, 3_000_000)]
     for s0, s1 in zip(stds, stds[1:], strict=False):
         assert np.all(s1 > s0)
+
+
+# -- one follower's fused beliefs ------------------------------------------------------------
+
+def _fusion(reading_std=(0.5, 0.1), z=2.33, max_age_s=2.0):
+    from cosim.estimation.fusion import Fusion, packet_forecast_factory
+    from cosim.estimation.tracks import PacketEstimates, packet_state_cov
+    from cosim.predict import Predictor
+
+    pred = Predictor(7, 0.1, fresh_age_s=0.2, clip_speed_at_zero=True)
+    shared = PacketEstimates(Q_JERK, packet_state_cov(0.01, 0.01, 0.05), (-6.0, 2.0),
+                             packet_forecast_factory(pred))
+    cov = None if reading_std is None else np.diag(np.square(reading_std))
+    return Fusion(4, shared, pred, cov, z, max_age_s), pred
+
+
+def _cruise_packet(sender, t_gen_us, x0, v, a=0.0, seq=None, n=7):
+    from cosim.network.beacon import Beacon
+
+    t = t_gen_us / 1e6
+    x = x0 + v * t + 0.5 * a * t * t
+    vv = v + a * t
+    plan_v = np.maximum(vv + a * 0.1 * np.arange(n + 1), 0.0)
+    plan_x = x + 0.1 * np.concatenate(([0.0], np.cumsum(plan_v[:-1])))
+    return Beacon(sender=sender, seq=t_gen_us // 100_000 if seq is None else seq,
+                  t_gen_us=t_gen_us, x_m=x, v_mps=vv, a_mps2=a, u_mps2=a,
+                  speed_samples_mps=np.full(5, vv), sample_period_s=0.1, gp_gamma_s=np.nan,
+                  gp_noise_mps=np.nan, gp_signal_mps=np.nan, gp_mean="centred",
+                  plan_t_us=t_gen_us, plan_x_m=plan_x, plan_v_mps=plan_v,
+                  plan_a_mps2=np.full(n + 1, a), plan_step_s=0.1)
+
+
+def test_noisy_readings_are_filtered_and_the_margin_is_z_sigma():
+    fusion, pred = _fusion(reading_std=(0.5, 0.1), z=2.0)
+    rng = np.random.default_rng(5)
+    errs, margins = [], []
+    for k in range(1, 200):  # the predecessor cruises at 20 m/s from x = 100 m; no packets
+        t = k * STEP_US
+        true_x = 100.0 + 20.0 * t / 1e6
+        fusion.observe_reading(t, true_x + 0.5 * rng.standard_normal(),
+                               20.0 + 0.1 * rng.standard_normal())
+        b = fusion.beliefs({}, {}, t)[3]
+        g = fusion.track.estimate(t)
+        errs.append(g.mean[0] - true_x)
+        margins.append(g.mean[0] - b.x_m[0])
+        assert b.source == "sensor"
+        assert b.x_m[0] == pytest.approx(g.mean[0] - 2.0 * g.std[0])
+    errs = np.array(errs[50:])
+    assert np.std(errs) < 0.25  # the raw readings' 0.5 m halved at least
+    assert np.all(np.array(margins[50:]) > 0.0)
+    assert np.mean(np.abs(errs) <= np.array(margins[50:])) > 0.9  # z = 2: ~95 % covered
+
+
+def test_a_fresher_packet_beats_a_stale_reading():
+    fusion, pred = _fusion(reading_std=(0.1, 0.05))
+    # a reading at 0 s of a vehicle cruising at 20 m/s, then it brakes at -4 m/s^2 from 0.1 s
+    fusion.observe_reading(0, 100.0, 20.0)
+    t_now = 900_000
+    pkt = _cruise_packet(3, 100_000, 100.0, 20.0, a=0.0, seq=1)
+    latest = {3: pkt}
+    fusion.beliefs({3: pred.belief(pkt, 200_000)}, latest, 200_000)
+    brake = _cruise_packet(3, 700_000, 100.0 + 20.0 * 0.1 - 0.5 * 4 * 0.0, 20.0, seq=7)
+    # the braking packet: generated at 0.7 s, after 0.6 s at -4 m/s^2 (v = 17.6)
+    from dataclasses import replace
+    brake = replace(brake, x_m=100.0 + 20.0 * 0.7 - 2.0 * 0.36, v_mps=17.6, a_mps2=-4.0,
+                    plan_v_mps=np.maximum(17.6 - 0.4 * np.arange(8), 0.0),
+                    plan_a_mps2=np.full(8, -4.0))
+    latest = {3: brake}
+    b = fusion.beliefs({3: pred.belief(brake, t_now)}, latest, t_now)[3]
+    assert b.v_mps[0] == pytest.approx(17.6 - 4.0 * 0.2, abs=0.1)  # not the reading's 20
+    held = 100.0 + 20.0 * 0.9  # the stale reading dead-reckoned
+    assert b.x_m[0] < held - 0.5
+
+
+def test_a_packet_too_old_is_no_ghost_but_the_predecessor_stays():
+    fusion, pred = _fusion(reading_std=None, max_age_s=2.0)
+    old = {2: _cruise_packet(2, 0, 130.0, 27.0), 3: _cruise_packet(3, 0, 110.0, 27.0)}
+    now = 3_000_000
+    beliefs = {j: pred.belief(p, now) for j, p in old.items()}
+    out = fusion.beliefs(beliefs, old, now)
+    assert set(out) == {3}
+    # the predecessor's estimate after 3 s on its last packet alone: metres of uncertainty
+    assert beliefs[3].x_m[0] - out[3].x_m[0] > 1.0
+    assert out[3].v_std_mps[0] > 0.5

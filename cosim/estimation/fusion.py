@@ -1,0 +1,141 @@
+"""One follower's beliefs with their state uncertainty: the packets' forecasts re-anchored at the
+filtered states, and planned against the lower confidence bound of every position.
+
+:class:`Fusion` takes the beliefs the :class:`~cosim.predict.Predictor` builds from the newest
+packets (their shape over the horizon: the shared plan, the GP forecast, or the held state)
+and the follower's range readings, and returns the beliefs the controller plans with:
+
+* the immediate predecessor, when the follower measures it, has its own
+  :class:`~cosim.estimation.kalman.Track` fusing every range reading and every packet from it
+  (each at its own time, a late packet re-fused before the readings after it); its belief is
+  the packet's forecast re-anchored at the filtered state now;
+* every other vehicle (and the predecessor without a sensor) is estimated from its newest
+  packet alone (:class:`~cosim.estimation.tracks.PacketEstimates`, shared by the platoon); its
+  belief keeps the forecast's mean and takes the estimate's uncertainty;
+* **the margin**: every belief's positions are moved back by ``z`` position standard deviations
+  of the estimate now (``z`` = ``estimation.margin_sigma``, by default the standard normal
+  quantile of ``1 - controller.smpc.chance_level_per_step``: 2.33), and the speed's standard
+  deviation now is the estimate's, so that the gap rows, the safe-stopping check (from the
+  speed's lower bound, mean minus the event span times its std) and the EB mode all read the
+  lower confidence bound of the gap: a follower keeps a larger gap as its estimate of the
+  vehicle ahead degrades, and plans against the worst case the estimate allows;
+* **no ghosts**: a vehicle other than the immediate predecessor whose newest packet is older
+  than ``estimation.max_packet_age_s`` is dropped from the beliefs (it no longer pulls the
+  follower through the spacing cost); the predecessor is kept, with its uncertainty.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..control.base import Belief
+from .kalman import Track
+from .tracks import PacketEstimates, PacketForecast
+
+__all__ = ["Fusion"]
+
+
+class Fusion:
+    """One follower's fused beliefs (see the module docstring).
+
+    Parameters
+    ----------
+    vehicle : int
+        The follower's id (its predecessor is ``vehicle - 1``).
+    shared : PacketEstimates
+        The platoon's packet-only estimates (their settings are the tracks' too).
+    predictor : cosim.predict.Predictor
+        The platoon's predictor (re-anchoring, sensed-only beliefs, the packets' GPs).
+    reading_cov : ndarray, shape (2, 2) or None
+        The range readings' noise covariance (position, speed); None: no range sensor.
+    margin_sigma : float
+        ``z``: positions move back by ``z`` standard deviations.
+    max_packet_age_s : float
+        Beyond this age a packet no longer makes a belief (except the predecessor's).
+    history_s : float
+        How far back a late packet is fused at its own time.
+    """
+
+    def __init__(self, vehicle: int, shared: PacketEstimates, predictor,
+                 reading_cov: np.ndarray | None, margin_sigma: float, max_packet_age_s: float,
+                 history_s: float = 2.0):
+        self.vehicle = int(vehicle)
+        self.pred = self.vehicle - 1
+        self.shared = shared
+        self.predictor = predictor
+        self.reading_cov = None if reading_cov is None else np.asarray(reading_cov, float)
+        self.z = float(margin_sigma)
+        self.max_age_us = int(round(max_packet_age_s * 1_000_000))
+        self.track: Track | None = (shared.new_track(history_s) if reading_cov is not None
+                                    else None)
+        self._fused_seq = -1
+        self._last_reading_us = -1
+
+    def observe_reading(self, t_us: int, x_m: float, v_mps: float) -> None:
+        """A range reading of the predecessor taken at ``t_us`` (absolute position and speed of
+        its rear bumper); a reading already fused is ignored."""
+        if self.track is None or t_us <= self._last_reading_us:
+            return
+        self._last_reading_us = int(t_us)
+        self.track.add_reading(int(t_us), (x_m, v_mps), self.reading_cov)
+
+    def _observe_packet(self, pkt) -> None:
+        if pkt.seq != self._fused_seq:
+            self._fused_seq = pkt.seq
+            self.track.add_packet(pkt.t_gen_us, (pkt.x_m, pkt.v_mps, pkt.a_mps2),
+                                  self.shared.packet_cov, self.shared.forecast(pkt))
+
+    def beliefs(self, beliefs: dict[int, Belief], latest: dict, now_us: int) -> dict[int, Belief]:
+        """The controller's beliefs from the predictor's ``beliefs`` (by sender), the newest
+        packets ``latest`` (by sender) and the readings observed so far, at ``now_us``."""
+        reanchor = self.predictor.reanchor
+        pred_belief = None
+        if self.track is not None:
+            pkt = latest.get(self.pred)
+            if pkt is not None:
+                self._observe_packet(pkt)
+            b = beliefs.get(self.pred)
+            if self.track.started:
+                g = self.track.estimate(now_us)
+                x, v = float(g.mean[0]), max(float(g.mean[1]), 0.0)
+                sx, sv = math.sqrt(g.cov[0, 0]), math.sqrt(g.cov[1, 1])
+                x_lo = x - self.z * sx
+                pred_belief = (self.predictor.sensed(self.pred, x_lo, v, sv) if b is None
+                               else reanchor(b, x_lo, v, sv))
+            else:
+                pred_belief = b
+        out: dict[int, Belief] = {}
+        for j, b in beliefs.items():
+            if j == self.pred and self.track is not None:
+                continue
+            pkt = latest.get(j)
+            if pkt is None:
+                out[j] = b
+                continue
+            if j != self.pred and now_us - pkt.t_gen_us > self.max_age_us:
+                continue  # too old to believe: no ghost
+            g = self.shared.estimate(pkt, now_us)
+            sx, sv = math.sqrt(g.cov[0, 0]), math.sqrt(g.cov[1, 1])
+            v_std0 = math.hypot(float(b.v_std_mps[0]), sv)
+            out[j] = reanchor(b, float(b.x_m[0]) - self.z * sx, float(b.v_mps[0]), v_std0)
+        if pred_belief is not None:
+            out[self.pred] = pred_belief
+        return out
+
+
+def packet_forecast_factory(predictor):
+    """``pkt -> PacketForecast`` cached per packet (the platoon's tracks share it)."""
+    cache: dict[tuple[int, int], PacketForecast] = {}
+
+    def forecast(pkt) -> PacketForecast:
+        key = (pkt.sender, pkt.seq)
+        fc = cache.get(key)
+        if fc is None:
+            if len(cache) > 512:
+                cache.clear()
+            fc = cache[key] = PacketForecast(pkt, predictor.gp_model)
+        return fc
+
+    return forecast
