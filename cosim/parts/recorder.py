@@ -1,8 +1,10 @@
 """What a run records: per tick and vehicle, per link, per packet (the raw trace).
 
-The :class:`Recorder` preallocates one array per recorded quantity (ticks x vehicles, ticks x
-links) and collects packets and forecasts as they happen; :meth:`Recorder.trace` returns the
-:class:`RunTrace` that :mod:`cosim.results` turns into tables.
+The :class:`Recorder` preallocates its per-tick arrays: one record of dtype :data:`TICK_DTYPE`
+per tick and vehicle (written in one assignment per control tick), one array per quantity per
+tick and link; it collects packets and forecasts as they happen. :meth:`Recorder.trace`
+returns the :class:`RunTrace` (one array per quantity) that :mod:`cosim.results` turns into
+tables.
 
 Packets are a numpy structured array of dtype :data:`PACKET_DTYPE`, one row per packet per
 link in sending order: ``t_send_us`` (generation time, integer microseconds), ``sender``,
@@ -19,7 +21,7 @@ import numpy as np
 from ..control.base import SOURCE_CODES, Belief, Command
 from .sensor import Measurement
 
-__all__ = ["PACKET_DTYPE", "RunTrace", "Recorder"]
+__all__ = ["PACKET_DTYPE", "TICK_DTYPE", "RunTrace", "Recorder"]
 
 PACKET_DTYPE = np.dtype([("t_send_us", np.int64), ("sender", np.int64), ("receiver", np.int64),
                          ("seq", np.int64), ("latency_us", np.int64)])
@@ -27,6 +29,16 @@ PACKET_DTYPE = np.dtype([("t_send_us", np.int64), ("sender", np.int64), ("receiv
 
 LOST = -1
 """``latency_us`` of a lost packet."""
+
+TICK_DTYPE = np.dtype([
+    ("x_m", np.float64), ("v_mps", np.float64), ("a_mps2", np.float64),
+    ("sensed_gap_m", np.float64), ("sensed_range_rate_mps", np.float64),
+    ("u_mps2", np.float64), ("eb", np.bool_), ("solved", np.bool_), ("nodes", np.float64),
+    ("qp_solves", np.float64), ("node_limit", np.bool_), ("events_active", np.bool_),
+    ("solve_time_s", np.float64), ("eb_safe_stop", np.bool_)])
+"""What a vehicle's control tick records (:meth:`Recorder.control`): its measurement, its
+command and the command's diagnostics; the fields are the :class:`RunTrace` arrays of the same
+names."""
 
 
 @dataclass
@@ -109,16 +121,10 @@ class Recorder:
         k, n = n_ticks, n_vehicles
         self.links = list(links)
         self.link_index = {lk: i for i, lk in enumerate(self.links)}
-        z = lambda dt=float: np.zeros((k, n), dtype=dt)  # noqa: E731
-        self.x_m, self.v_mps, self.a_mps2, self.u_mps2 = z(), z(), z(), z()
-        self.eb = z(bool)
-        self.solved = np.ones((k, n), bool)
-        self.nodes, self.qp_solves = z(), z()
-        self.node_limit, self.events_active = z(bool), z(bool)
-        self.solve_time_s = z()
-        self.sensed_gap_m = np.full((k, n), np.nan)
-        self.sensed_range_rate_mps = np.full((k, n), np.nan)
-        self.eb_safe_stop = z(bool)
+        self.ticks = np.zeros((k, n), dtype=TICK_DTYPE)
+        self.ticks["solved"] = True
+        self.ticks["sensed_gap_m"] = np.nan
+        self.ticks["sensed_range_rate_mps"] = np.nan
         self.source = np.zeros((k, len(self.links)), dtype=np.int8)
         self.aoi_s = np.full((k, len(self.links)), np.nan)
         self.packet_rows: list[tuple[int, int, int, int, int]] = []
@@ -136,23 +142,11 @@ class Recorder:
 
     def control(self, k: int, i: int, m: Measurement, cmd: Command) -> None:
         """Vehicle ``i``'s measurement and command at tick ``k``."""
-        self.x_m[k, i] = m.x_m
-        self.v_mps[k, i] = m.v_mps
-        self.a_mps2[k, i] = m.a_mps2
-        self.sensed_gap_m[k, i] = m.gap_m
-        self.sensed_range_rate_mps[k, i] = m.range_rate_mps
-        self.u_mps2[k, i] = float(cmd.u_mps2)
-        self.eb[k, i] = cmd.eb
-        self.solved[k, i] = cmd.solved
-        info = cmd.info
-        if info:
-            get = info.get
-            self.nodes[k, i] = get("nodes", 0.0)
-            self.qp_solves[k, i] = get("qp_solves", 0.0)
-            self.node_limit[k, i] = bool(get("node_limit", 0.0))
-            self.events_active[k, i] = bool(get("events_active", 0.0))
-            self.solve_time_s[k, i] = get("solve_time_s", 0.0)
-            self.eb_safe_stop[k, i] = bool(get("eb_safe_stop", 0.0))
+        get = cmd.info.get
+        self.ticks[k, i] = (
+            m.x_m, m.v_mps, m.a_mps2, m.gap_m, m.range_rate_mps, cmd.u_mps2, cmd.eb,
+            cmd.solved, get("nodes", 0.0), get("qp_solves", 0.0), get("node_limit", 0.0),
+            get("events_active", 0.0), get("solve_time_s", 0.0), get("eb_safe_stop", 0.0))
 
     def packet(self, t_send_us: int, sender: int, receiver: int, seq: int,
                latency_us: int | None) -> None:
@@ -172,17 +166,14 @@ class Recorder:
         """The finished trace (with the plant's collision and gap tracking), truncated to the
         ``len(t_s)`` ticks simulated (fewer than preallocated when the run ended early)."""
         k = len(t_s)
-        if k > len(self.x_m):
-            raise ValueError(f"{k} ticks simulated, {len(self.x_m)} recorded")
-        cut = (lambda a: a[:k]) if k < len(self.x_m) else (lambda a: a)  # noqa: E731
+        if k > len(self.ticks):
+            raise ValueError(f"{k} ticks simulated, {len(self.ticks)} recorded")
+        ticks = self.ticks[:k]
+        per_tick = {name: np.ascontiguousarray(ticks[name]) for name in TICK_DTYPE.names}
+        cut = (lambda a: a[:k]) if k < len(self.ticks) else (lambda a: a)  # noqa: E731
         return RunTrace(
-            t_s=t_s, x_m=cut(self.x_m), v_mps=cut(self.v_mps), a_mps2=cut(self.a_mps2),
-            u_mps2=cut(self.u_mps2), eb=cut(self.eb), solved=cut(self.solved),
-            nodes=cut(self.nodes), qp_solves=cut(self.qp_solves),
-            node_limit=cut(self.node_limit), events_active=cut(self.events_active),
-            solve_time_s=cut(self.solve_time_s), links=list(self.links),
-            source=cut(self.source), aoi_s=cut(self.aoi_s),
-            packets=packet_array(self.packet_rows), stale=stale,
+            t_s=t_s, **per_tick, links=list(self.links), source=cut(self.source),
+            aoi_s=cut(self.aoi_s), packets=packet_array(self.packet_rows), stale=stale,
             min_gap_m=plant.min_gap_m.copy(), collisions=plant.collisions.copy(),
             collision_time_s=plant.collision_time_s.copy(),
             first_collision_s=plant.first_collision_s.copy(),
@@ -190,6 +181,4 @@ class Recorder:
             rest_since_s=plant.rest_since_s.copy(), ended_at_s=float(ended_at_s),
             end_cause=end_cause, gp_fits=gp_fits, gp_failures=gp_failures,
             wall_time_s=wall_time_s, events=events, predictions=self.prediction_rows,
-            sensed_gap_m=cut(self.sensed_gap_m),
-            sensed_range_rate_mps=cut(self.sensed_range_rate_mps),
-            eb_safe_stop=cut(self.eb_safe_stop), seed_independent=bool(seed_independent))
+            seed_independent=bool(seed_independent))

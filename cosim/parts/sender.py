@@ -178,7 +178,8 @@ class Sender:
         plan[0, 1:] = cmd.plan_x_m
         plan[1, 1:] = cmd.plan_v_mps
         plan[2, 1:] = cmd.plan_a_mps2
-        self.plan = (readonly(plan[0]), readonly(plan[1]), readonly(plan[2]))
+        readonly(plan)
+        self.plan = (plan[0], plan[1], plan[2])  # views of a read-only array: read-only
 
     def beacon(self, now_us: int, x_m: float, v_mps: float, a_mps2: float) -> Beacon:
         """The beacon generated at ``now_us`` with the sender's state ``x_m, v_mps, a_mps2``

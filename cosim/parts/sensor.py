@@ -142,28 +142,29 @@ class RangeSensor:
         self._exact = (config.gap_noise_std_m == 0.0 and config.range_rate_noise_std_mps == 0.0
                        and config.dropout_prob == 0.0)
 
-    def _update(self, now_us: int) -> None:
-        cfg, i = self._cfg, self._i
+    def _update(self, now_us: int, gap_m: float, rate_mps: float) -> None:
+        """A new reading of the true gap ``gap_m`` and range rate ``rate_mps`` at ``now_us``
+        (its three draws taken whatever the outcome)."""
+        cfg = self._cfg
         if self._exact:
             u_drop, n_gap, n_rate = 1.0, 0.0, 0.0
         else:
             u_drop = float(self._rng.random())
             n_gap, n_rate = self._rng.standard_normal(2).tolist()
-        st = self._plant.state
-        gap = float(st[i - 1, 0] - st[i, 0] - self._length_m)
-        if gap > cfg.max_range_m:
+        if gap_m > cfg.max_range_m:
             self._reading = None
         elif u_drop >= cfg.dropout_prob:
-            rate = float(st[i - 1, 1] - st[i, 1])
-            self._reading = (now_us, gap + cfg.gap_noise_std_m * n_gap,
-                             rate + cfg.range_rate_noise_std_mps * n_rate)
+            self._reading = (now_us, gap_m + cfg.gap_noise_std_m * n_gap,
+                             rate_mps + cfg.range_rate_noise_std_mps * n_rate)
 
     def measure(self, now_us: int) -> Measurement:
-        x, v, a = self._plant.state[self._i].tolist()
-        if self._i == 0:
+        st, i = self._plant.state, self._i
+        x, v, a = st[i].tolist()
+        if i == 0:
             return Measurement(x, v, a)
         if now_us >= self._next_us:
-            self._update(now_us)
+            x_ahead, v_ahead, _ = st[i - 1].tolist()
+            self._update(now_us, x_ahead - x - self._length_m, v_ahead - v)
             self._next_us = now_us + self._period_us
         r = self._reading
         if r is None:
