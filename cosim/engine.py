@@ -22,11 +22,12 @@ schedules a stop event at that plant step's instant, ahead of everything else at
 and later never happen, and the recorded arrays hold the ticks simulated (those before it).
 
 What a run is made of is built by :func:`cosim.assembly.assemble` (the plant, the links, the
-vehicles' parts of :mod:`cosim.parts`, the recorder); the engine starts one process per role,
-hands every tick and packet to the parts and the :class:`~cosim.parts.Recorder`, and counts the
-events it schedules. A ``progress`` callback is called at the start and, from a last process
-(priority ``PROGRESS``, after everything else of its instant), every simulated second, then at
-the end: it reads nothing and changes nothing of the run.
+vehicles' parts of :mod:`cosim.parts`, the recorder); the engine starts one process per role
+(the plant; the control ticks, every vehicle's at each tick instant in id order; each vehicle's
+beacons), hands every tick and packet to the parts and the :class:`~cosim.parts.Recorder`, and
+counts the events it schedules. A ``progress`` callback is called at the start and, from a
+last process (priority ``PROGRESS``, after everything else of its instant), every simulated
+second, then at the end: it reads nothing and changes nothing of the run.
 """
 
 from __future__ import annotations
@@ -128,13 +129,14 @@ class Simulation:
                 clock.timeout(0, PLANT).callbacks.append(StopSimulation.callback)
                 return
 
-    def _control_proc(self, clock: _Clock, veh: Vehicle):
-        env, step_us = clock.env, self.clocks.control_us
+    def _control_proc(self, clock: _Clock):
+        env, step_us, vehicles = clock.env, self.clocks.control_us, self.vehicles
         yield clock.timeout(0, CONTROL)
         for k in range(self.clocks.n_ticks):
             if k:
                 yield clock.timeout(step_us, CONTROL)
-            self._tick(env.now, k, veh)
+            for veh in vehicles:  # every vehicle's tick, in id order
+                self._tick(env.now, k, veh)
 
     def _beacon_proc(self, clock: _Clock, veh: Vehicle):
         i = veh.vehicle
@@ -220,8 +222,7 @@ class Simulation:
         env = clock.env
         t0 = time.perf_counter()
         env.process(self._plant_proc(clock))
-        for veh in self.vehicles:
-            env.process(self._control_proc(clock, veh))
+        env.process(self._control_proc(clock))
         for veh in self.vehicles:
             if self.platoon.beacons[veh.vehicle]:
                 env.process(self._beacon_proc(clock, veh))

@@ -164,13 +164,14 @@ def test_a_gp_is_fitted_only_where_a_receiver_can_use_it():
 
 
 def test_the_engine_counts_the_events_it_schedules():
-    """2 s of the linear baseline, r = 1, PER 0: 200 plant steps, 10 x 20 ticks, 9 x 20 beacons
-    (the last vehicle is heard by nobody) and as many deliveries."""
+    """2 s of the linear baseline, r = 1, PER 0: 200 plant steps, 20 tick instants (every
+    vehicle ticks at each), 9 x 20 beacons (the last vehicle is heard by nobody) and as many
+    deliveries."""
     from cosim.engine import Simulation
 
     tr = Simulation(linear(duration_s=2.0)).run()
     assert len(tr.packets) == 180
-    assert tr.events == 200 + 200 + 180 + 180
+    assert tr.events == 200 + 20 + 180 + 180
 
 
 def test_a_progress_callback_sees_the_simulated_time_and_changes_no_output(tmp_path):

@@ -11,8 +11,9 @@
                 Sender (beacon: state, samples, GP fit, plan) --> links (loss, latency)
 
 The assembly (:mod:`cosim.assembly`) builds the parts; the engine (:mod:`cosim.engine`) only
-owns the clock: it starts one process per vehicle role and per link and hands what happens to
-the parts and the :class:`Recorder`. Each part is a small class with a
+owns the clock: it starts one process per role (the plant, the control ticks, each vehicle's
+beacons), schedules a delivery per packet and hands what happens to the parts and the
+:class:`Recorder`. Each part is a small class with a
 Protocol or a single implementation here; the controller declares the belief mode it wants.
 The sensors are a registry, :data:`SENSORS` (``sensor.model``).
 """
