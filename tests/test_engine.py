@@ -174,6 +174,32 @@ def test_the_engine_counts_the_events_it_schedules():
     assert tr.events == 200 + 20 + 180 + 180
 
 
+def test_the_recorder_keeps_each_ticks_measurement_command_and_diagnostics():
+    from cosim.control.base import Command
+    from cosim.parts import Measurement, Recorder
+    from cosim.vehicle import Plant, PlantParams
+
+    rec = Recorder(3, 2, [(0, 1)])
+    plan = np.zeros(2)
+    rec.control(0, 1, Measurement(1.0, 2.0, 3.0, 4.5, -0.5, 0.0),
+                Command(0.25, plan, plan, plan, eb=True, solved=False,
+                        info={"nodes": 7, "qp_solves": 9.0, "node_limit": 1.0,
+                              "solve_time_s": 0.01}))
+    rec.control(1, 0, Measurement(5.0, 6.0, 7.0), Command(-1.0, plan, plan, plan))
+    plant = Plant(np.array([10.0, 0.0]), np.full(2, 20.0), np.zeros(2), PlantParams(), 0.01)
+    tr = rec.trace(t_s=np.array([0.0, 0.1]), plant=plant, stale=np.zeros(2, int), gp_fits=0,
+                   gp_failures=0, wall_time_s=0.0, events=0, ended_at_s=0.2)
+    assert (tr.x_m[0, 1], tr.v_mps[0, 1], tr.a_mps2[0, 1], tr.u_mps2[0, 1]) == (1, 2, 3, 0.25)
+    assert (tr.sensed_gap_m[0, 1], tr.sensed_range_rate_mps[0, 1]) == (4.5, -0.5)
+    assert tr.eb[0, 1] and not tr.solved[0, 1] and tr.node_limit[0, 1]
+    assert (tr.nodes[0, 1], tr.qp_solves[0, 1], tr.solve_time_s[0, 1]) == (7, 9, 0.01)
+    assert not tr.events_active[0, 1] and not tr.eb_safe_stop[0, 1]
+    # no range reading: NaN; without diagnostics: zeros; a tick not (yet) recorded is "solved"
+    assert np.isnan(tr.sensed_gap_m[1, 0]) and tr.nodes[1, 0] == 0 and tr.solved[1, 0]
+    assert tr.x_m.shape == (2, 2) and tr.eb.dtype == bool and tr.x_m.flags.c_contiguous
+    assert tr.solved[1, 1] and tr.x_m[1, 1] == 0.0
+
+
 def test_a_progress_callback_sees_the_simulated_time_and_changes_no_output(tmp_path):
     sc = linear(duration_s=3.5, **{"channel.per": 0.3, "topology.r": 2})
     seen: list[float] = []
