@@ -22,8 +22,8 @@ and kept in :class:`KeyedStreams`, which also tells whether any of them drew.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import networkx as nx
 import numpy as np
 
 from . import rng
@@ -35,6 +35,9 @@ from .parts import Estimator, GPFits, Recorder, Sender, Vehicle, make_sensor
 from .predict import Predictor, fresh_age_s
 from .topology import in_neighbors, load_topology
 from .vehicle import Plant, PlantParams
+
+if TYPE_CHECKING:  # networkx is imported on first use (cosim.topology builds the graph)
+    import networkx as nx
 
 __all__ = ["Clocks", "KeyedStreams", "Platoon", "assemble", "to_us"]
 
