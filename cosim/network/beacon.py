@@ -7,6 +7,7 @@ sender when later packets are lost), and the sender's MPC plan for the next N st
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -75,7 +76,8 @@ class Beacon:
 
     @property
     def has_gp(self) -> bool:
-        return bool(np.isfinite(self.gp_gamma_s))
+        """True when the packet carries GP hyper-parameters (``gp_gamma_s`` finite)."""
+        return math.isfinite(self.gp_gamma_s)
 
 
 class PacketTable:
