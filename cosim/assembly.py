@@ -32,6 +32,7 @@ from .control import make_controller
 from .leader import SpeedProfile, make_profile
 from .network.channel import US_PER_S, Link, make_link
 from .parts import Estimator, GPFits, Recorder, Sender, Vehicle, make_sensor
+from .estimation.fusion import make_fusions
 from .predict import Predictor, fresh_age_s
 from .topology import in_neighbors, load_topology
 from .vehicle import Plant, PlantParams
@@ -203,11 +204,15 @@ def assemble(scenario: Scenario) -> Platoon:
     controllers = [make_controller(sc, i, known[i], profile) for i in range(n)]
     gp_fits = GPFits(sc.gp, tm.control_period_s)
     predictions = sc.output.predictions
+    fusions = make_fusions(sc, predictor, [c.belief_mode for c in controllers])
     vehicles = tuple(
         Vehicle(vehicle=i, sensor=sensors[i],
                 estimator=Estimator(i, known[i], predictor, controllers[i].belief_mode,
                                     length_m=pl.length_m,
-                                    speed_noise_std_mps=sc.sensor.range_rate_noise_std_mps),
+                                    speed_noise_std_mps=getattr(sc.sensor.model_params,
+                                                                "range_rate_noise_std_mps",
+                                                                0.0),
+                                    fusion=fusions[i]),
                 controller=controllers[i],
                 sender=Sender(i, sc.controller.horizon_steps, tm.control_period_s, v0, gp_fits,
                               fits_gp=gp_fits.wanted(

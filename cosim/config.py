@@ -61,6 +61,7 @@ __all__ = [
     "GPConfig",
     "PredictionConfig",
     "SensorConfig",
+    "EstimationConfig",
     "CollisionConfig",
     "OutputConfig",
     "REPLACED_KEYS",
@@ -328,6 +329,44 @@ class PredictionConfig(_Section):
 PredictionConfig = _kw(PredictionConfig, "prediction.")
 
 
+class EstimationConfig(_Section):
+    """How a follower estimates the vehicles it knows (design decision 10; docs/model.md,
+    Estimation): a Kalman filter fusing range readings and packets, and the margins the
+    controller takes from its uncertainty."""
+
+    model: str = param("kalman", "kalman = a jerk-driven Kalman filter per known vehicle "
+                       "fuses readings and packets, beliefs planned against the lower "
+                       "confidence bound of positions; raw = the readings taken as the truth "
+                       "and every packet believed whatever its age (before 2026-12-25)",
+                       choices=("kalman", "raw"))
+    jerk_psd_m2ps5: float = param(1.0, "power spectral density of the unknown jerk (the "
+                                  "filter's process noise beside the forecast's own)",
+                                  unit="m^2/s^5", gt=0.0, le=1e4)
+    packet_position_std_m: float = param(0.01, "noise of a packet's position (the sender "
+                                         "knows its state exactly; this keeps the update "
+                                         "well posed)", unit="m", gt=0.0, le=10.0)
+    packet_speed_std_mps: float = param(0.01, "noise of a packet's speed", unit="m/s",
+                                        gt=0.0, le=10.0)
+    packet_accel_std_mps2: float = param(0.05, "noise of a packet's acceleration",
+                                         unit="m/s^2", gt=0.0, le=10.0)
+    margin_sigma: float = param(-1.0, "z: believed positions move back by z standard "
+                                "deviations; -1 = the standard normal quantile of 1 - "
+                                "controller.smpc.chance_level_per_step", ge=-1.0, le=10.0)
+    max_packet_age_s: float = param(2.0, "a packet older than this makes no belief (no "
+                                    "ghosts), except the immediate predecessor's",
+                                    unit="s", gt=0.0, le=3600.0)
+    history_s: float = param(2.0, "how far back a late packet is fused at its own time",
+                             unit="s", gt=0.0, le=60.0)
+
+    def _check(self, names: KeyNames) -> None:
+        if self.margin_sigma != -1.0 and self.margin_sigma < 0.0:
+            raise ConfigError("estimation.margin_sigma must be >= 0 (or -1 for automatic)",
+                              "estimation.margin_sigma")
+
+
+EstimationConfig = _kw(EstimationConfig, "estimation.")
+
+
 def _sensor_check(self: Any, names: KeyNames) -> None:
     SENSORS.check_flat(self, self.model, names, f'{names.label("model")} = "{self.model}"')
 
@@ -416,6 +455,8 @@ class Scenario(_Section):
     gp: GPConfig = section(GPConfig, "the broadcast Gaussian-process model")
     prediction: PredictionConfig = section(PredictionConfig, "beliefs from packets")
     sensor: SensorConfig = section(SensorConfig, "the onboard sensor on the predecessor")
+    estimation: EstimationConfig = section(EstimationConfig, "what a follower knows, and "
+                                           "how well")
     collision: CollisionConfig = section(CollisionConfig, "what a collision does")
     output: OutputConfig = section(OutputConfig, "recorded outputs")
 
@@ -426,6 +467,11 @@ class Scenario(_Section):
             raise ConfigError(f"sensor.period_s = {self.sensor.period_s} s must be a multiple "
                               f"of timing.control_period_s = {self.timing.control_period_s} s "
                               "(the sensor is read at the control ticks)", "sensor.period_s")
+        ratio = self.sensor.latency_s / self.timing.control_period_s
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise ConfigError(f"sensor.latency_s = {self.sensor.latency_s} s must be a multiple "
+                              f"of timing.control_period_s = {self.timing.control_period_s} s "
+                              "(the sensor is read at the control ticks)", "sensor.latency_s")
         margin = self.controller.smpc.eb_predict_margin_m
         if margin >= self.platoon.eb_threshold_m:
             raise ConfigError(f"controller.smpc.eb_predict_margin_m = {margin} m must be below "

@@ -34,7 +34,7 @@ from ..control.base import Belief
 from .kalman import Track
 from .tracks import PacketEstimates, PacketForecast
 
-__all__ = ["Fusion"]
+__all__ = ["Fusion", "make_fusions", "margin_sigma"]
 
 
 class Fusion:
@@ -139,3 +139,44 @@ def packet_forecast_factory(predictor):
         return fc
 
     return forecast
+
+
+def margin_sigma(scenario) -> float:
+    """``z`` of a scenario: ``estimation.margin_sigma``, or with -1 the standard normal
+    quantile of ``1 - controller.smpc.chance_level_per_step`` (2.33 by default)."""
+    z = scenario.estimation.margin_sigma
+    if z != -1.0:
+        return float(z)
+    from statistics import NormalDist
+
+    return NormalDist().inv_cdf(1.0 - scenario.controller.smpc.chance_level_per_step)
+
+
+def make_fusions(scenario, predictor, belief_modes) -> list[Fusion | None]:
+    """One :class:`Fusion` per follower whose controller builds predicted beliefs, with
+    ``estimation.model = "kalman"`` (None for the leader, for ``hold``-mode controllers and
+    with ``raw``); the packet-only estimates shared by the platoon."""
+    est = scenario.estimation
+    if est.model != "kalman":
+        return [None] * len(belief_modes)
+    pl = scenario.platoon
+    from .tracks import packet_state_cov
+
+    shared = PacketEstimates(est.jerk_psd_m2ps5,
+                             packet_state_cov(est.packet_position_std_m,
+                                              est.packet_speed_std_mps,
+                                              est.packet_accel_std_mps2),
+                             (min(pl.accel_min_mps2, pl.input_min_mps2),
+                              max(pl.accel_max_mps2, pl.input_max_mps2)),
+                             packet_forecast_factory(predictor))
+    sensor = scenario.sensor.model_params
+    if hasattr(sensor, "gap_noise_std_m"):
+        floor = 1e-3  # an exact reading still leaves the update well posed
+        reading_cov = np.diag([max(sensor.gap_noise_std_m, floor) ** 2,
+                               max(sensor.range_rate_noise_std_mps, floor) ** 2])
+    else:
+        reading_cov = None
+    z = margin_sigma(scenario)
+    return [Fusion(i, shared, predictor, reading_cov, z, est.max_packet_age_s, est.history_s)
+            if i > 0 and mode == "predict" else None
+            for i, mode in enumerate(belief_modes)]

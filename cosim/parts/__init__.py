@@ -36,6 +36,7 @@ from .sensor import (
     NoSensorParams,
     OwnStateSensor,
     RangeSensor,
+    PerfectSensorParams,
     RangeSensorParams,
     Sensor,
 )
@@ -60,7 +61,11 @@ SENSORS: Registry[Any, Callable[..., Sensor]] = Registry("sensor", (
           "own state only; the predecessor known through packets only, the "
           "communication-only reading"),
     Entry("range", RangeSensorParams, _range,
-          "own state plus a radar on the immediate predecessor: its gap and range rate"),
+          "own state plus a radar on the immediate predecessor: its gap and range rate, "
+          "noisy, delayed, with dropouts (defaults: a long-range radar's data sheet)"),
+    Entry("perfect", PerfectSensorParams, _range,
+          "own state plus an exact range sensor on the immediate predecessor: the true gap "
+          "and range rate of now at every tick"),
 ))
 """Sensors by ``sensor.model``: ``entry.factory(entry.params, plant, vehicle, stream) ->
 Sensor`` (``plant``: the truth it reads, never writes; ``stream``: the vehicle's keyed

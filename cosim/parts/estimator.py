@@ -11,7 +11,12 @@ share). The belief mode (``predict`` or ``hold``) is the one the vehicle's contr
 With a range-sensor reading of the immediate predecessor (:class:`~cosim.parts.sensor.
 Measurement` with ``has_range``), that predecessor's belief is re-anchored at the measured
 position and speed (:meth:`~cosim.predict.Predictor.reanchor`); without any packet from it, the
-belief is the measurement held (:meth:`~cosim.predict.Predictor.sensed`).
+belief is the measurement held (:meth:`~cosim.predict.Predictor.sensed`). That is the ``raw``
+estimation (``estimation.model = "raw"``): the reading taken as the truth.
+
+With a :class:`~cosim.estimation.fusion.Fusion` (``estimation.model = "kalman"``, the default,
+for controllers in ``predict`` mode), the readings and packets are fused by a Kalman filter
+instead, and every belief carries the estimate's uncertainty (see :mod:`cosim.estimation`).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..control.base import Belief, BeliefMode
+from ..estimation.fusion import Fusion
 from ..network.beacon import Beacon, PacketTable
 from ..network.channel import US_PER_S
 from ..predict import Predictor
@@ -43,14 +49,18 @@ class Estimator:
     length_m : float
         Vehicle length (the measured gap is bumper to bumper).
     speed_noise_std_mps : float
-        Standard deviation of the sensor's range rate (the re-anchored speed's uncertainty).
+        Standard deviation of the sensor's range rate (the re-anchored speed's uncertainty;
+        raw estimation only).
+    fusion : Fusion, optional
+        The follower's fusing estimator; None: the raw estimation.
     """
 
     __slots__ = ("vehicle", "in_neighbors", "predictor", "mode", "table", "length_m",
-                 "speed_noise_std_mps")
+                 "speed_noise_std_mps", "fusion")
 
     def __init__(self, vehicle: int, in_neighbors: tuple[int, ...], predictor: Predictor,
-                 mode: BeliefMode, *, length_m: float = 5.0, speed_noise_std_mps: float = 0.0):
+                 mode: BeliefMode, *, length_m: float = 5.0, speed_noise_std_mps: float = 0.0,
+                 fusion: Fusion | None = None):
         self.vehicle = int(vehicle)
         self.in_neighbors = tuple(in_neighbors)
         self.predictor = predictor
@@ -58,6 +68,7 @@ class Estimator:
         self.table = PacketTable()
         self.length_m = float(length_m)
         self.speed_noise_std_mps = float(speed_noise_std_mps)
+        self.fusion = fusion
 
     def accept_initial(self, pkt: Beacon) -> None:
         """Hold ``pkt`` as its sender's newest packet before the run starts (the steady-state
@@ -76,6 +87,11 @@ class Estimator:
             pkt = latest.get(j)
             if pkt is not None:
                 out[j] = belief(pkt, now_us, mode)
+        fusion = self.fusion
+        if fusion is not None:
+            if m is not None and m.has_range:
+                fusion.observe_reading(m.reading_t_us, m.ahead_x_m, m.ahead_v_mps)
+            return fusion.beliefs(out, latest, now_us)
         if m is not None and m.has_range:
             j = self.vehicle - 1
             x_now = m.x_m + self.length_m + m.gap_m
