@@ -28,5 +28,6 @@ def linear(**overrides) -> cosim.Scenario:
 
 @pytest.fixture(scope="session")
 def paper_linear_run():
-    """The default 60 s, 10-vehicle paper run with the linear baseline (PER 0)."""
-    return cosim.run(linear())
+    """The default 60 s, 10-vehicle paper run with the linear baseline (PER 0) and the perfect
+    range sensor (its readings equal the truth)."""
+    return cosim.run(linear(**{"sensor.model": "perfect"}))

@@ -62,7 +62,7 @@ def test_same_seed_gives_byte_identical_csv(tmp_path):
 
 
 def test_at_per_zero_the_seed_changes_nothing(tmp_path):
-    sc = linear(duration_s=20.0)
+    sc = linear(duration_s=20.0, **{"sensor.model": "perfect"})
     a = _csv_digest(cosim.run(sc), tmp_path, "a")
     b = _csv_digest(cosim.run(sc.with_overrides({"seed": 12345})), tmp_path, "b")
     assert a == b

@@ -21,8 +21,14 @@ def _plant(gap_m: float = 10.0, v_front: float = 20.0, v_rear: float = 22.0) -> 
     return Plant([15.0 + gap_m, 10.0], [v_front, v_rear], [0.0, 0.0], PlantParams(), 0.01)
 
 
+EXACT = {"gap_noise_std_m": 0.0, "range_rate_noise_std_mps": 0.0, "dropout_prob": 0.0,
+         "latency_s": 0.0}
+"""The range sensor's keys that make it exact (its defaults are a real radar's)."""
+
+
 def _sensor(plant, **cfg) -> RangeSensor:
-    return RangeSensor(plant, 1, RangeSensorParams(**cfg), rng.stream(0, 0, "sensor", 1))
+    return RangeSensor(plant, 1, RangeSensorParams(**{**EXACT, **cfg}),
+                       rng.stream(0, 0, "sensor", 1))
 
 
 def test_an_exact_sensor_reads_the_true_gap_and_range_rate():
@@ -70,9 +76,44 @@ def test_no_reading_beyond_the_maximum_range():
     assert _sensor(_plant(gap_m=150.0), max_range_m=200.0).measure(0).has_range
 
 
+def test_a_reading_describes_the_truth_one_latency_earlier():
+    plant = _plant()
+    s = _sensor(plant, latency_s=0.2)
+    assert not s.measure(0).has_range and not s.measure(100_000).has_range
+    m = s.measure(200_000)  # the reading of t = 0, 0.2 s old
+    assert m.reading_t_us == 0 and m.reading_age_s == pytest.approx(0.2)
+    # the predecessor's absolute state then: the ego's state then plus the reading
+    assert (m.ahead_x_m, m.ahead_v_mps) == (pytest.approx(25.0), pytest.approx(20.0))
+    assert m.gap_m == pytest.approx(10.0 - 2.0 * 0.2)  # dead-reckoned to now
+
+
+def test_a_bias_shifts_every_gap_reading():
+    assert _sensor(_plant(), gap_bias_m=0.7).measure(0).gap_m == pytest.approx(10.7)
+
+
+def test_the_perfect_sensor_reads_the_truth_at_any_range_and_draws_nothing():
+    sc = cosim.Scenario().with_overrides({"sensor.model": "perfect"})
+    stream = rng.stream(0, 0, "sensor", 1)
+    before = stream.bit_generator.state
+    m = make_sensor(sc, _plant(gap_m=900.0), 1, stream).measure(0)
+    assert m.gap_m == pytest.approx(900.0) and m.reading_age_s == 0.0
+    assert stream.bit_generator.state == before
+    assert not sc.sensor.model_params.certainly_draws()
+
+
+def test_the_default_sensor_is_the_data_sheet_radar():
+    p = cosim.Scenario().sensor.model_params
+    assert isinstance(p, RangeSensorParams)
+    assert (p.gap_noise_std_m, p.range_rate_noise_std_mps, p.max_range_m, p.latency_s) == (
+        0.1, 0.12, 250.0, 0.1)
+    assert p.certainly_draws()
+
+
 def test_the_period_must_be_a_multiple_of_the_control_period():
     with pytest.raises(ConfigError, match="sensor.period_s"):
         cosim.Scenario().with_overrides({"sensor.period_s": 0.15})
+    with pytest.raises(ConfigError, match="sensor.latency_s"):
+        cosim.Scenario().with_overrides({"sensor.latency_s": 0.05})
 
 
 def test_make_sensor_follows_the_model():
@@ -120,7 +161,7 @@ def _braking_run(**extra):
 
 
 def test_the_run_records_the_sensed_gap_which_equals_the_true_gap():
-    r = _braking_run(**{"sensor.model": "range"})
+    r = _braking_run(**{"sensor.model": "perfect"})
     ts = r.timeseries
     f = ts[ts.vehicle > 0]
     np.testing.assert_allclose(f.sensed_gap_m, f.gap_m, atol=1e-9)

@@ -689,6 +689,7 @@ name = "det"
 trials = 3
 outputs = ["metrics", "timeseries", "packets"]
 """ + FAST_BASE.format(duration=2.0) + """\
+"sensor.model" = "perfect"
 [axes]
 "channel.per" = [0.0, 0.2]
 "topology.r" = [1, 2]
@@ -754,7 +755,8 @@ def test_seed_independence_is_what_the_streams_say():
     from cosim.simulate import run
 
     base = {"duration_s": 2.0, "controller.name": "linear", "gp.enabled": False,
-            "topology.r": 2}
+            "topology.r": 2, "sensor.gap_noise_std_m": 0.0,
+            "sensor.range_rate_noise_std_mps": 0.0, "sensor.dropout_prob": 0.0}
     cases = [({}, True), ({"channel.per": 0.1}, False),
              ({"sensor.gap_noise_std_m": 0.05}, False), ({"sensor.dropout_prob": 0.1}, False),
              ({"timing.beacon_phase": "random"}, False),
