@@ -134,7 +134,7 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
     lb, ub : ndarray
         The normalised bounds (:func:`root_box`).
     tol : float
-        Feasibility tolerance of a constant row (scaled by ``1 + |row bound|``).
+        Feasibility tolerance (>= 0) of a constant row (scaled by ``1 + |row bound|``).
 
     Returns
     -------
@@ -142,21 +142,24 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
         None when a constant row is violated (infeasible).
     """
     fixed = lb == ub
-    notfixed = ~fixed
-    free = notfixed.nonzero()[0]
+    free = (~fixed).nonzero()[0]
     fix = fixed.nonzero()[0]
     xf = lb[fix]
+    x_fixed = np.where(fixed, lb, 0.0)  # the fixed variables' values, 0 at the free ones
     # rows: constant (checked, dropped), single-variable (bounds) or kept
     G = p.G
-    off = G[:, fix] @ xf
+    off = G @ x_fixed
     hl, hu = p.hl, p.hu
     active = np.isfinite(hl) | np.isfinite(hu)
     # nonzeros per row among the free columns; rows without a finite bound: dropped (0)
-    nnz = np.where(active, np.count_nonzero(G[:, free], axis=1), 0)
+    nnz = (G[:, free] != 0.0).sum(axis=1) * active
     const_rows = active & (nnz == 0)
-    if const_rows.any():
-        o = off[const_rows]
-        hu_c, hl_c = hu[const_rows], hl[const_rows]
+    # a row within [hl, hu] is within the widened bounds: the widened test only for a constant
+    # row outside its bounds
+    outside = const_rows & ((off > hu) | (off < hl))
+    if outside.any():
+        o = off[outside]
+        hu_c, hl_c = hu[outside], hl[outside]
         with np.errstate(invalid="ignore"):
             bad = ((o > hu_c + tol * (1 + np.abs(hu_c)))
                    | (o < hl_c - tol * (1 + np.abs(hl_c))))
@@ -166,8 +169,8 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
     ecls = b""
     eoff = None
     if p.A is not None and p.A.shape[0]:
-        eoff = p.A[:, fix] @ xf
-        ennz = np.count_nonzero(p.A[:, free], axis=1)
+        eoff = p.A @ x_fixed
+        ennz = (p.A[:, free] != 0.0).sum(axis=1)
         ec = ennz == 0
         if np.any(np.abs(eoff[ec] - p.b[ec]) > tol * (1 + np.abs(p.b[ec]))):
             return None
@@ -280,7 +283,7 @@ class Reduction:
         grid : ndarray or None
             The event grid (bounds of event deviations are snapped onto it).
         tol : float
-            Feasibility tolerance of the bounds from single-variable rows.
+            Feasibility tolerance (>= 0) of the bounds from single-variable rows.
 
         Returns
         -------
@@ -324,11 +327,11 @@ class Reduction:
             neg = coef < 0.0
             lo2 = np.where(neg, hi, lo)
             hi2 = np.where(neg, lo, hi)
-            lo2[np.isnan(lo2)] = -_INF
-            hi2[np.isnan(hi2)] = _INF
+            # the tightest bound per variable; a NaN one (an infinite row bound times a zero
+            # tolerance) is no bound: fmax / fmin ignore NaN
             u = self.buniq
-            rlb[u] = np.maximum(rlb[u], np.maximum.reduceat(lo2, self.bstart))
-            rub[u] = np.minimum(rub[u], np.minimum.reduceat(hi2, self.bstart))
+            rlb[u] = np.fmax(rlb[u], np.fmax.reduceat(lo2, self.bstart))
+            rub[u] = np.fmin(rub[u], np.fmin.reduceat(hi2, self.bstart))
             rint = self.rint
             if rint.size:
                 rlb[rint] = np.ceil(rlb[rint] - 1e-9)
@@ -336,7 +339,8 @@ class Reduction:
             if self.rev_e is not None:
                 if not snap_to_grid(grid, rlb, rub, self.rev_e):
                     return None
-            if (rlb > rub + tol * (1 + np.abs(rub))).any():
+            # rlb <= rub implies rlb <= the widened rub: the widened test only when it fails
+            if (rlb > rub).any() and (rlb > rub + tol * (1 + np.abs(rub))).any():
                 return None
             np.minimum(rlb, rub, out=rlb)
         rp.lb[:] = rlb

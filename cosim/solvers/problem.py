@@ -77,7 +77,7 @@ class NodeProblem:
 
     def objective(self, z: np.ndarray) -> float:
         """``0.5 z'Pz + c'z``."""
-        return float(0.5 * z @ (self.P @ z) + self.c @ z)
+        return float(z @ (0.5 * (self.P @ z) + self.c))
 
 
 @dataclass(slots=True)

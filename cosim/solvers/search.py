@@ -43,6 +43,56 @@ class _Rounding:
     violated: np.ndarray | None
 
 
+class _TickData:
+    """What rounding and branching need of one tick's data, prepared when the search first
+    branches (a tick with nothing to branch on solves one QP and needs none of it).
+
+    Parameters
+    ----------
+    problem : NodeProblem
+        The problem, with this tick's data.
+    integer : ndarray of int
+        Its integer columns.
+    feas_tol : float
+        The feasibility tolerance of a row.
+
+    Attributes
+    ----------
+    hu_tol, hl_tol : ndarray
+        The row bounds widened by the feasibility tolerance (scaled by ``1 + |bound|``).
+    """
+
+    __slots__ = ("problem", "integer", "hu_tol", "hl_tol", "_free_bin", "_columns")
+
+    def __init__(self, problem: NodeProblem, integer: np.ndarray, feas_tol: float):
+        self.problem = problem
+        self.integer = integer
+        with np.errstate(invalid="ignore"):
+            self.hu_tol = problem.hu + feas_tol * (1.0 + np.abs(problem.hu))
+            self.hl_tol = problem.hl - feas_tol * (1.0 + np.abs(problem.hl))
+        self._free_bin: np.ndarray | None = None
+        self._columns: dict[bytes, np.ndarray] = {}
+
+    def free_binaries(self) -> np.ndarray:
+        """The cost-free binaries: integers in [0, 1] without cost (their value is free for a
+        given rest of the point). Found on first use: only a rounded point that violates a
+        row, or an event node that rounding did not close, asks for them."""
+        if self._free_bin is None:
+            p, ints = self.problem, self.integer
+            binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
+            nocost = (p.c[ints] == 0.0) & ~(p.P[:, ints] != 0.0).any(axis=0)
+            self._free_bin = ints[binary & nocost]
+        return self._free_bin
+
+    def columns(self, cand: np.ndarray) -> np.ndarray:
+        """``G[:, cand]``, gathered once per candidate set."""
+        key = cand.tobytes()
+        Gc = self._columns.get(key)
+        if Gc is None:
+            Gc = self._columns[key] = self.problem.G[:, cand]
+        return Gc
+
+
 class Search:
     """Best-first branch-and-bound on one node problem with persistent node solvers.
 
@@ -96,32 +146,20 @@ class Search:
         # columns whose bounds propagation may tighten: integers and event deviations
         J = np.r_[self._int, ev.e_index if ev is not None else np.empty(0, np.int64)]
         self._propagation = BoundPropagation(prob, J, self._int.size, self._grid, spacing)
-        self.refresh()
 
     def refresh(self) -> None:
-        """Per-tick preparation (the problem's arrays changed): the row bounds widened by the
-        feasibility tolerance and the cost-free binaries (integers in [0, 1] without cost:
-        their value is free for a given rest of the point)."""
-        p = self.problem
-        tol = self.feas_tol
-        with np.errstate(invalid="ignore"):
-            self._hu_tol = p.hu + tol * (1.0 + np.abs(p.hu))
-            self._hl_tol = p.hl - tol * (1.0 + np.abs(p.hl))
-        ints = self._int
-        binary = (p.lb[ints] >= 0.0) & (p.ub[ints] <= 1.0)
-        nocost = (p.c[ints] == 0.0) & ~(p.P[:, ints] != 0.0).any(axis=0)
-        self._free_bin = ints[binary & nocost]
-        self._gc: dict[bytes, np.ndarray] = {}  # G[:, candidates] per candidate set
+        """The problem's arrays changed (a new tick): the node solvers and the bound
+        propagation read them again when next needed."""
         self._propagation.invalidate()
         self._nodes.mark_stale()
 
     # -- rounding and branching ------------------------------------------------------------
 
-    def _candidate(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+    def _candidate(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray, tick: _TickData,
                    snap_events: bool = True) -> _Rounding:
         """The relaxation solution rounded and repaired (``snap_events=False``: integers only,
         the event deviations as they are); its point is None unless it satisfies every
-        constraint."""
+        constraint (the rows within ``tick``'s widened bounds)."""
         p = self.problem
         zr = z.copy()
         ints = self._int
@@ -134,17 +172,17 @@ class Search:
             zr[ev.t_index] = self._phi[self._gi, j]
         # integers and events are rounded onto bounds that are integral / on the grid; the QP's
         # continuous values are within their bounds up to its tolerance: project them
-        zr = np.minimum(np.maximum(zr, lb), ub)
-        hu_tol, hl_tol = self._hu_tol, self._hl_tol
+        np.minimum(np.maximum(zr, lb, out=zr), ub, out=zr)
+        hu_tol, hl_tol = tick.hu_tol, tick.hl_tol
         gz = p.G @ zr
         viol = np.maximum(gz - hu_tol, hl_tol - gz)
         # the total violation is positive exactly when some row is violated
         total = float(np.maximum(viol, 0.0).sum())
         if total > 0.0:
-            cand = self._free_bin
+            cand = tick.free_binaries()
             cand = cand[lb[cand] < ub[cand]]
             if cand.size:
-                gz, total = self._repair(zr, gz, total, cand)
+                gz, total = self._repair(zr, gz, total, cand, tick)
             if total > 0.0:
                 return _Rounding(None, (gz > hu_tol) | (gz < hl_tol))
         if p.A is not None and p.A.shape[0]:
@@ -152,16 +190,13 @@ class Search:
                 return _Rounding(None, None)
         return _Rounding(zr, None)
 
-    def _repair(self, zr: np.ndarray, gz: np.ndarray, total: float,
-                cand: np.ndarray) -> tuple[np.ndarray, float]:
+    def _repair(self, zr: np.ndarray, gz: np.ndarray, total: float, cand: np.ndarray,
+                tick: _TickData) -> tuple[np.ndarray, float]:
         """Greedy repair of a rounded point by flipping cost-free binaries (``zr`` changed in
         place): each step flips the one that lowers the total row violation most, until it is
         0 or no flip lowers it. Returns the row activities and total violation of the result."""
-        key = cand.tobytes()
-        Gc = self._gc.get(key)
-        if Gc is None:
-            Gc = self._gc[key] = self.problem.G[:, cand]
-        hu_t, hl_t = self._hu_tol[:, None], self._hl_tol[:, None]
+        Gc = tick.columns(cand)
+        hu_t, hl_t = tick.hu_tol[:, None], tick.hl_tol[:, None]
         with np.errstate(invalid="ignore"):
             for _ in range(2 * cand.size):
                 d = 1.0 - 2.0 * zr[cand]  # the flip of each candidate
@@ -207,12 +242,12 @@ class Search:
         if ints.size:
             zi = z[ints]
             frac = np.abs(zi - zi.round())
-            frac[~(lb[ints] < ub[ints])] = 0.0
-            idx = np.flatnonzero(frac > self.int_tol)
+            frac[lb[ints] >= ub[ints]] = 0.0  # fixed
+            idx = (frac > self.int_tol).nonzero()[0]
             if idx.size > 1 and violated is not None and violated.any():
                 # prefer the fractional integers that enter a row the rounded (repaired)
                 # relaxation violates: the others can be read off the rest of the point
-                enters = (self.problem.G[np.ix_(violated, ints[idx])] != 0.0).any(axis=0)
+                enters = (self.problem.G[violated][:, ints[idx]] != 0.0).any(axis=0)
                 if enters.any():
                     idx = idx[enters]
             if idx.size:
@@ -256,6 +291,7 @@ class Search:
                 ev is not None and (lb0[ev.e_index] < ub0[ev.e_index]).any()):
             return self._single_qp(lb0, ub0)
         node = self._nodes.solve
+        tick = _TickData(p, ints, self.feas_tol)
         inc_z: np.ndarray | None = None
         inc = _INF
         nodes = qps = failures = propagated = 0
@@ -273,7 +309,7 @@ class Search:
                 heap.clear()
                 break
             if (prop and depth_neg == 0 or prop == "all") and not tighten(
-                    lb, ub, self._hu_tol, self._hl_tol):
+                    lb, ub, tick.hu_tol, tick.hl_tol):
                 propagated += 1
                 continue
             if nodes >= node_limit:
@@ -292,7 +328,7 @@ class Search:
             obj = dual if dual < obj_p else obj_p  # the node's lower bound
             if obj >= inc - (abs_gap + rel_gap * abs(inc)):
                 continue
-            rnd = self._candidate(z, lb, ub)
+            rnd = self._candidate(z, lb, ub, tick)
             if rnd.point is not None:
                 objr = p.objective(rnd.point)
                 if objr < inc:
@@ -300,9 +336,9 @@ class Search:
                 if objr <= obj_p + abs_gap + rel_gap * abs(objr):
                     continue  # the node is solved (its relaxation's solution is integral)
             j = -1
-            if ev is not None and self._free_bin.size:
+            if ev is not None and tick.free_binaries().size:
                 if rnd.point is None:
-                    rnd = self._candidate(z, lb, ub, snap_events=False)
+                    rnd = self._candidate(z, lb, ub, tick, snap_events=False)
                 if rnd.point is not None:
                     # the relaxation's optimum is attained (or nearly, with the events
                     # snapped) with integral (repaired, cost-free) binaries: branch on the

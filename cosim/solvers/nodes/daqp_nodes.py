@@ -19,8 +19,10 @@ class DAQPNodes:
     wrong node solutions on rare ticks.
 
     DAQP's constraints are the variable bounds followed by the rows: ``G`` (two-sided
-    inequalities), then ``A`` (equalities, constraint type 5). Per tick the adapter passes the
-    new ``H``, ``f``, rows and row bounds; per node the bounds, with the constraint types.
+    inequalities), then ``A`` (equalities, constraint type 5). ``update`` changes only what it
+    is given: the first node of a tick passes the new ``H``, ``f``, rows and every bound, each
+    further node its bounds; every node passes the constraint types too (the documented
+    override of the warm start).
 
     Parameters
     ----------
@@ -45,14 +47,16 @@ class DAQPNodes:
         n = prob.n
         m = prob.G.shape[0]
         p = prob.A.shape[0] if prob.A is not None else 0
-        self._n = n
-        self._m = m
         # the constraints' bounds (variables, G rows, A rows) and types (5: an equality)
         self._bu = np.empty(n + m + p)
         self._bl = np.empty(n + m + p)
         self._sense = np.zeros(n + m + p, dtype=np.int32)
         self._sense[n + m:] = 5
         self._Acat = np.empty((m + p, n))
+        self._n, self._m = n, m
+        # the variables' and the G rows' parts of the bounds (views, written per node / tick)
+        self._bu_x, self._bl_x = self._bu[:n], self._bl[:n]
+        self._bu_g, self._bl_g = self._bu[n:n + m], self._bl[n:n + m]
 
     @staticmethod
     def available() -> bool:
@@ -64,36 +68,37 @@ class DAQPNodes:
         return True
 
     def _refresh(self) -> None:
+        """The tick's data, with the variable bounds already written: set up on the first
+        tick, then one update of ``H``, ``f``, the rows and every bound."""
         p = self.prob
         n, m = self._n, self._m
         self._Acat[:m] = p.G
-        self._bu[n:n + m] = np.minimum(p.hu, 1e30)
-        self._bl[n:n + m] = np.maximum(p.hl, -1e30)
+        np.minimum(p.hu, 1e30, out=self._bu_g)
+        np.maximum(p.hl, -1e30, out=self._bl_g)
         if p.A is not None:
             self._Acat[m:] = p.A
             self._bu[n + m:] = p.b
             self._bl[n + m:] = p.b
         if not self._setup:
-            self._bu[:n] = np.minimum(p.ub, 1e30)
-            self._bl[:n] = np.maximum(p.lb, -1e30)
             self.model.setup(p.P, p.c, self._Acat, self._bu, self._bl, self._sense)
             self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
             self._setup = True
         else:
-            self.model.update(H=p.P, f=p.c, A=self._Acat, bupper=self._bu, blower=self._bl)
+            self.model.update(H=p.P, f=p.c, A=self._Acat, bupper=self._bu, blower=self._bl,
+                              sense=self._sense)
         self.stale = False
 
     def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, float]:
         """See :meth:`NodeSolver.solve` (an active-set solution is exact: ``dual_obj`` is inf)."""
+        np.minimum(ub, 1e30, out=self._bu_x)
+        np.maximum(lb, -1e30, out=self._bl_x)
         if self.stale:
             self._refresh()
-        n = self._n
-        self._bu[:n] = np.minimum(ub, 1e30)
-        self._bl[:n] = np.maximum(lb, -1e30)
-        # the constraint types given at every solve: without them DAQP warm-starts from the
-        # previous solve's active set (of another node or tick), which left it on wrong node
-        # solutions (5,000-node ticks that a fresh model solves at the root)
-        self.model.update(bupper=self._bu, blower=self._bl, sense=self._sense)
+        else:
+            # the constraint types given at every solve: without them DAQP warm-starts from
+            # the previous solve's active set (of another node or tick), which left it on
+            # wrong node solutions (5,000-node ticks that a fresh model solves at the root)
+            self.model.update(bupper=self._bu, blower=self._bl, sense=self._sense)
         x, _, flag, _ = self.model.solve()
         if flag >= 1:
             return OK, np.array(x, copy=True), math.inf
