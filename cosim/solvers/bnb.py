@@ -152,9 +152,8 @@ class BranchAndBound:
         search.refresh()
         res = search.run(rlb, rub.copy(), self.node_limit)
         if res.x is not None:
-            z = np.empty(p.n)
+            z = split.x_fixed.copy()
             z[split.free] = res.x
-            z[split.fix] = split.xf
             res.x = z
             res.objective = p.objective(z)
         res.time_s = time.perf_counter() - t0

@@ -103,6 +103,8 @@ class RowSplit:
         Indices of the free and the fixed variables.
     xf : ndarray
         Values of the fixed variables.
+    x_fixed : ndarray
+        The point with the fixed variables at their values and the free ones at 0.
     off : ndarray
         Every inequality row's activity of the fixed variables.
     nnz : ndarray of int8
@@ -118,6 +120,7 @@ class RowSplit:
     free: np.ndarray
     fix: np.ndarray
     xf: np.ndarray
+    x_fixed: np.ndarray
     off: np.ndarray
     nnz: np.ndarray
     eoff: np.ndarray | None
@@ -176,7 +179,7 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
             return None
         ecls = ec.tobytes()
     key = fixed.tobytes() + cls.tobytes() + ecls
-    return RowSplit(key, fixed, free, fix, xf, off, cls, eoff, ecls)
+    return RowSplit(key, fixed, free, fix, xf, x_fixed, off, cls, eoff, ecls)
 
 
 class Reduction:
@@ -198,10 +201,9 @@ class Reduction:
         The reduced problem (preallocated; :meth:`fill` writes it).
     """
 
-    __slots__ = ("free", "fix", "rows", "brows", "bvar", "erows", "prob", "p_idx", "pf_idx",
-                 "g_idx", "bcoef_idx", "rint", "rev_e", "border", "buniq", "bstart", "p_out",
-                 "g_out", "bint_tol", "bint_any", "brows_s", "bcoef_s", "bint_tol_s", "pf_flat",
-                 "pf_mat")
+    __slots__ = ("free", "fix", "rows", "brows", "bvar", "erows", "prob", "p_idx", "g_idx",
+                 "bcoef_idx", "round_int", "snap_e", "border", "buniq", "bstart", "p_out",
+                 "g_out", "bint_tol", "bint_any", "brows_s", "bcoef_s", "bint_tol_s")
 
     def __init__(self, full: NodeProblem, split: RowSplit, feas_tol: float):
         free, fix, nnz, ecls = split.free, split.fix, split.nnz, split.ecls
@@ -217,7 +219,6 @@ class Reduction:
         nf = free.size
         # flat (Fortran-order) indices into the full P and G
         self.p_idx = (free[None, :] * n + free[:, None]).ravel(order="F")
-        self.pf_idx = (fix[None, :] * n + free[:, None]).ravel(order="F")
         self.g_idx = (free[None, :] * m + rows[:, None]).ravel(order="F")
         self.bcoef_idx = free[bvar] * m + brows
         # integer bound rows keep their row-space feasibility tolerance when they become bounds:
@@ -235,14 +236,10 @@ class Reduction:
         self.brows_s = brows[self.border]
         self.bcoef_s = self.bcoef_idx[self.border]
         self.bint_tol_s = self.bint_tol[self.border]
-        # the fixed columns of P (free rows), a Fortran-order matrix over a flat buffer
-        self.pf_flat = np.empty(nf * fix.size)
-        self.pf_mat = self.pf_flat.reshape(nf, fix.size, order="F")
         pos = -np.ones(n, dtype=np.int64)
         pos[free] = np.arange(nf)
         integer = pos[np.asarray(full.integer, dtype=np.int64)]
         integer = integer[integer >= 0]
-        self.rint = integer
         events = None
         ev = full.events
         if ev is not None:
@@ -253,7 +250,11 @@ class Reduction:
                 phi = ev.phi()[keep]
                 events = EventBlock(e_index=e_red[keep], t_index=t_red[keep],
                                     grid=np.asarray(ev.grid, dtype=float), neg_log_p=phi)
-        self.rev_e = events.e_index if events is not None else None
+        # the integers and event deviations whose bounds the bound rows tighten: rounded inward
+        # / snapped inward onto the grid after (the other bounds are integral / on the grid)
+        self.round_int = np.intersect1d(integer, self.buniq)
+        self.snap_e = (np.intersect1d(events.e_index, self.buniq) if events is not None
+                       else np.empty(0, dtype=np.int64))
         A = b = None
         if erows.size:
             A = np.zeros((erows.size, nf), order="F")
@@ -291,21 +292,20 @@ class Reduction:
             The reduced problem's root bounds (fresh arrays, also written into ``prob``), or
             None when the single-variable rows leave an empty box (infeasible).
         """
-        free, fix, xf, off, eoff = split.free, split.fix, split.xf, split.off, split.eoff
+        free, off, eoff = split.free, split.off, split.eoff
         rp = self.prob
         rows, brows = self.rows, self.brows
         # fill the reduced problem (flat Fortran-order copies)
-        Pf = p.P.ravel(order="F")
-        Pf.take(self.p_idx, out=self.p_out)
-        p.c.take(free, out=rp.c)
-        if fix.size:
-            Pf.take(self.pf_idx, out=self.pf_flat)
-            rp.c += self.pf_mat.dot(xf)
+        p.P.ravel(order="F").take(self.p_idx, out=self.p_out)
+        # the free variables' linear term: c plus P's fixed columns times their values
+        (p.c + p.P @ split.x_fixed).take(free, out=rp.c)
         Gf = p.G.ravel(order="F")
         Gf.take(self.g_idx, out=self.g_out)
-        offr = off[rows]
-        np.subtract(p.hl[rows], offr, out=rp.hl)
-        np.subtract(p.hu[rows], offr, out=rp.hu)
+        # the row bounds less the fixed variables' activity
+        hl_free = p.hl - off
+        hu_free = p.hu - off
+        hl_free.take(rows, out=rp.hl)
+        hu_free.take(rows, out=rp.hu)
         if self.erows.size:
             rp.A[:, :] = p.A[np.ix_(self.erows, free)]
             rp.b[:] = p.b[self.erows] - eoff[self.erows]
@@ -315,15 +315,14 @@ class Reduction:
             # in the grouped order of the bound rows (border)
             bs = self.brows_s
             coef = Gf[self.bcoef_s]
-            offb = off[bs]
-            hl_b, hu_b = p.hl[bs], p.hu[bs]
+            lo_num, hi_num = hl_free[bs], hu_free[bs]
             with np.errstate(invalid="ignore"):
                 if self.bint_any:
                     bt = self.bint_tol_s
-                    hl_b = hl_b - bt * (1.0 + np.abs(hl_b))
-                    hu_b = hu_b + bt * (1.0 + np.abs(hu_b))
-                lo = (hl_b - offb) / coef
-                hi = (hu_b - offb) / coef
+                    lo_num = lo_num - bt * (1.0 + np.abs(p.hl[bs]))
+                    hi_num = hi_num + bt * (1.0 + np.abs(p.hu[bs]))
+                lo = lo_num / coef
+                hi = hi_num / coef
             neg = coef < 0.0
             lo2 = np.where(neg, hi, lo)
             hi2 = np.where(neg, lo, hi)
@@ -332,13 +331,12 @@ class Reduction:
             u = self.buniq
             rlb[u] = np.fmax(rlb[u], np.fmax.reduceat(lo2, self.bstart))
             rub[u] = np.fmin(rub[u], np.fmin.reduceat(hi2, self.bstart))
-            rint = self.rint
-            if rint.size:
-                rlb[rint] = np.ceil(rlb[rint] - 1e-9)
-                rub[rint] = np.floor(rub[rint] + 1e-9)
-            if self.rev_e is not None:
-                if not snap_to_grid(grid, rlb, rub, self.rev_e):
-                    return None
+            ri = self.round_int
+            if ri.size:
+                rlb[ri] = np.ceil(rlb[ri] - 1e-9)
+                rub[ri] = np.floor(rub[ri] + 1e-9)
+            if not snap_to_grid(grid, rlb, rub, self.snap_e):
+                return None
             # rlb <= rub implies rlb <= the widened rub: the widened test only when it fails
             if (rlb > rub).any() and (rlb > rub + tol * (1 + np.abs(rub))).any():
                 return None
