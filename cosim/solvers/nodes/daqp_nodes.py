@@ -20,9 +20,10 @@ class DAQPNodes:
 
     DAQP's constraints are the variable bounds followed by the rows: ``G`` (two-sided
     inequalities), then ``A`` (equalities, constraint type 5). ``update`` changes only what it
-    is given: the first node of a tick passes the new ``H``, ``f``, rows and every bound, each
-    further node its bounds; every node passes the constraint types too (the documented
-    override of the warm start).
+    is given: the first node of a tick passes the new ``f``, rows and every bound (and ``H``
+    when it changed: its factorisation is the costly part of an update), each further node its
+    bounds; every node passes the constraint types too (the documented override of the warm
+    start).
 
     Parameters
     ----------
@@ -53,6 +54,7 @@ class DAQPNodes:
         self._sense = np.zeros(n + m + p, dtype=np.int32)
         self._sense[n + m:] = 5
         self._Acat = np.empty((m + p, n))
+        self._H = np.empty_like(prob.P)  # the H the model holds (a copy of the problem's P)
         self._n, self._m = n, m
         # the variables' and the G rows' parts of the bounds (views, written per node / tick)
         self._bu_x, self._bl_x = self._bu[:n], self._bl[:n]
@@ -69,7 +71,7 @@ class DAQPNodes:
 
     def _refresh(self) -> None:
         """The tick's data, with the variable bounds already written: set up on the first
-        tick, then one update of ``H``, ``f``, the rows and every bound."""
+        tick, then one update of ``f``, the rows and every bound (``H`` too if it changed)."""
         p = self.prob
         n, m = self._n, self._m
         self._Acat[:m] = p.G
@@ -80,11 +82,16 @@ class DAQPNodes:
             self._bu[n + m:] = p.b
             self._bl[n + m:] = p.b
         if not self._setup:
-            self.model.setup(p.P, p.c, self._Acat, self._bu, self._bl, self._sense)
+            self._H[:] = p.P
+            self.model.setup(self._H, p.c, self._Acat, self._bu, self._bl, self._sense)
             self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
             self._setup = True
-        else:
-            self.model.update(H=p.P, f=p.c, A=self._Acat, bupper=self._bu, blower=self._bl,
+        elif (p.P != self._H).any():
+            self._H[:] = p.P
+            self.model.update(H=self._H, f=p.c, A=self._Acat, bupper=self._bu, blower=self._bl,
+                              sense=self._sense)
+        else:  # the model keeps its H (and its factorisation)
+            self.model.update(f=p.c, A=self._Acat, bupper=self._bu, blower=self._bl,
                               sense=self._sense)
         self.stale = False
 
