@@ -143,8 +143,10 @@ class Search:
             spacing = self._spacing = float(np.min(np.diff(self._grid)))
             self._gi = np.arange(ev.e_index.size)
             self._mid = 0.5 * (self._grid[1:] + self._grid[:-1])
-        # columns whose bounds propagation may tighten: integers and event deviations
+        # the columns to branch on, whose bounds propagation may tighten: integers and event
+        # deviations
         J = np.r_[self._int, ev.e_index if ev is not None else np.empty(0, np.int64)]
+        self._branch_cols = J
         self._propagation = BoundPropagation(prob, J, self._int.size, self._grid, spacing)
 
     def refresh(self) -> None:
@@ -287,8 +289,8 @@ class Search:
         ``node_limit`` nodes; ``time_s`` of the result is left at 0."""
         p = self.problem
         ints, ev = self._int, self._ev
-        if not (ints.size and (lb0[ints] < ub0[ints]).any()) and not (
-                ev is not None and (lb0[ev.e_index] < ub0[ev.e_index]).any()):
+        J = self._branch_cols
+        if not (J.size and (lb0[J] < ub0[J]).any()):  # every integer and event fixed
             return self._single_qp(lb0, ub0)
         node = self._nodes.solve
         tick = _TickData(p, ints, self.feas_tol)
