@@ -74,6 +74,7 @@ class Predictor:
         self.step_us = int(round(step_s * US_PER_S))
         self.fresh_age_us = int(round(fresh_age_s * US_PER_S))
         self._k = np.arange(horizon_steps + 1, dtype=float)
+        self._k_ts = self._k * step_s  # the horizon's offsets k t_s
         self._models: dict[tuple[int, int], object] = {}
         self._beliefs: dict[tuple[int, int, str], Belief] = {}
         self._now_us = -1
@@ -167,7 +168,10 @@ class Predictor:
 
     def _euler_positions(self, x0: float, v: np.ndarray) -> np.ndarray:
         """Positions at k = 0..N from ``x0`` for the speeds ``v`` (k = 0..N) (forward Euler)."""
-        return np.concatenate(([x0], euler_positions(x0, v[0], v[1:], self.step_s)))
+        x = np.empty(self.n + 1)
+        x[0] = x0
+        x[1:] = euler_positions(x0, v[0], v[1:], self.step_s)
+        return x
 
     def _hold(self, pkt: Beacon, age_us: int) -> Belief:
         # constant-acceleration dead reckoning of the last packet over its age (speed clamped
@@ -213,7 +217,7 @@ class Predictor:
 
     def _gp(self, pkt: Beacon, age_us: int) -> Belief:
         model = self.gp_model(pkt)
-        q = (age_us + pkt.t_gen_us - pkt.plan_t_us) / US_PER_S + self._k * self.step_s
+        q = (age_us + pkt.t_gen_us - pkt.plan_t_us) / US_PER_S + self._k_ts
         mean, std, x0 = model.speed_and_start(q, pkt.plan_x_m[0])
         if self.clip and mean.min() < 0.0:
             if mean[0] < 0.0:
@@ -246,8 +250,8 @@ def _has_gp(pkt: Beacon) -> bool:
 
 def _forward_difference(v: np.ndarray, step_s: float) -> np.ndarray:
     """Accelerations (v[k+1] - v[k]) / step, the last one repeated (0 for a single speed)."""
-    a = np.empty_like(v)
-    a[:-1] = np.diff(v) / step_s
+    a = np.empty(len(v))
+    a[:-1] = (v[1:] - v[:-1]) / step_s
     a[-1] = a[-2] if len(v) > 1 else 0.0
     return a
 

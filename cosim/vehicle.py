@@ -126,9 +126,11 @@ def euler_rollout(x_m: float, v_mps: float, a_mps2: float, u_mps2: np.ndarray, t
     """
     n = len(u_mps2)
     vs, as_ = np.empty(n), np.empty(n)
-    v, a = v_mps, a_mps2
-    for k in range(n):
-        v, a = v + t_s * a, a + t_s * f_per_s * (u_mps2[k] - a)
+    v, a = float(v_mps), float(a_mps2)
+    # a sequential recursion over a handful of steps: on Python floats (numpy scalars would make
+    # every operation of the loop a numpy call)
+    for k, u in enumerate(np.asarray(u_mps2, dtype=float).tolist()):
+        v, a = v + t_s * a, a + t_s * f_per_s * (u - a)
         vs[k], as_[k] = v, a
     return euler_positions(x_m, v_mps, vs, t_s), vs, as_
 
@@ -141,7 +143,7 @@ def euler_positions(x0_m: float, v0_mps: float, plan_v_mps: np.ndarray,
     ----------
     x0_m, v0_mps : float
         Position (m) and speed (m/s) at k = 0.
-    plan_v_mps : ndarray, shape (N,)
+    plan_v_mps : ndarray, shape (N,), N >= 1
         The planned speeds at k = 1..N (m/s).
     t_s : float
         Step (s).
@@ -151,8 +153,10 @@ def euler_positions(x0_m: float, v0_mps: float, plan_v_mps: np.ndarray,
     ndarray, shape (N,)
         x(k) = x(0) + t_s (v(0) + ... + v(k-1)), k = 1..N (m).
     """
-    speeds = np.concatenate(([v0_mps], plan_v_mps))[:-1]  # v(0..N-1)
-    return x0_m + t_s * np.cumsum(speeds)
+    speeds = np.empty(len(plan_v_mps))  # v(0..N-1)
+    speeds[0] = v0_mps
+    speeds[1:] = plan_v_mps[:-1]
+    return x0_m + t_s * speeds.cumsum()
 
 
 def _hermite(x0: np.ndarray, v0: np.ndarray, x1: np.ndarray, v1: np.ndarray, h_s: float,
@@ -342,7 +346,7 @@ class Plant:
         if self.ended_at_s is not None:
             return
         s = self.state
-        new = s @ self._phi_t + np.outer(self.u_mps2, self._gamma)
+        new = s @ self._phi_t + self.u_mps2[:, None] * self._gamma
         v_new = new[:, 1]
         neg = v_new < 0.0
         if neg.any():
@@ -426,11 +430,12 @@ class Plant:
         contact = self._in_collision
         h, L = self.step_s, self.params.length_m
         paths = None
+        end_gaps = new[:-1, 0] - new[1:, 0] - L
         while True:
-            end_gaps = (new[:-1, 0] - new[1:, 0] - L) if paths is None else paths.end_gaps_m()
-            rear = np.flatnonzero((end_gaps <= 0.0) & ~contact[1:]) + 1
-            if not rear.size:
+            onset = (end_gaps <= 0.0) & ~contact[1:]
+            if not onset.any():
                 break
+            rear = np.flatnonzero(onset) + 1
             if paths is None:
                 paths = SubStepPaths(s, new, h, L)
             th = paths.first_contact(rear)
@@ -447,21 +452,26 @@ class Plant:
             for j in (r - 1, r):
                 if np.isnan(self.rest_since_s[j]):
                     self.rest_since_s[j] = t_s
-        if paths is not None:
+            end_gaps = paths.end_gaps_m()
+        self.state = new
+        if paths is not None:  # contacts moved vehicles to their rest positions
             now = paths.resting
             new[now, 0] = paths.rest_x_m[now]
             new[now, 1:] = 0.0
             self._at_rest |= now
-        self.state = new
-        np.minimum(self.min_gap_m[1:], self.gaps_m(), out=self.min_gap_m[1:])
+            end_gaps = self.gaps_m()
+        # (without a contact the end gaps are the gaps of the new state)
+        np.minimum(self.min_gap_m[1:], end_gaps, out=self.min_gap_m[1:])
         self.collision_time_s[1:] += contact[1:] * h
 
     def _step_end(self, s: np.ndarray, new: np.ndarray) -> None:
         """``"end"``: at the first collision, freeze every vehicle at that instant."""
         h, L = self.step_s, self.params.length_m
         self.state = new
-        rear = np.flatnonzero(self.gaps_m() <= 0.0) + 1
-        if rear.size:
+        gaps = self.gaps_m()
+        hit = gaps <= 0.0
+        if hit.any():
+            rear = np.flatnonzero(hit) + 1
             paths = SubStepPaths(s, new, h, L)
             th = paths.first_contact(rear)
             k = int(np.argmin(th))
@@ -474,4 +484,5 @@ class Plant:
             t_s = (self._steps + tk) * h
             self._contact(r, t_s, float(v[r] - v[r - 1]))
             self.ended_at_s = t_s
-        np.minimum(self.min_gap_m[1:], self.gaps_m(), out=self.min_gap_m[1:])
+            gaps = self.gaps_m()  # the state frozen at the contact
+        np.minimum(self.min_gap_m[1:], gaps, out=self.min_gap_m[1:])

@@ -430,14 +430,13 @@ class GPFitter:
         """Best seed-grid log-parameters (B, p) for residuals y (B, n)."""
         assert self._grid_m is not None and self._grid_c is not None and self._grid_x is not None
         iu, ju = self._grid_iu
-        # one vector-matrix product per row, not one (B, 15) @ (15, G) product: BLAS chooses
-        # its kernel (and so its rounding) by the shapes, and a row's fit must depend on that
-        # row alone (bit for bit, whatever else is in the batch)
-        prods = y[:, iu] * y[:, ju]
-        best = np.empty(prods.shape[0], dtype=np.intp)
-        for b in range(prods.shape[0]):
-            best[b] = (prods[b] @ self._grid_m + self._grid_c).argmax()  # approximate LOO
-        return self._grid_x[best]
+        # a stack of vector-matrix products, (B, 1, 15) @ (15, G), not one (B, 15) @ (15, G)
+        # product: matmul runs one BLAS call per stacked matrix, whose kernel (and so its
+        # rounding) is chosen by the matrix shapes, the same for every row; a row's fit must
+        # depend on that row alone (bit for bit, whatever else is in the batch)
+        prods = (y[:, iu] * y[:, ju])[:, None, :]
+        vals = np.matmul(prods, self._grid_m)[:, 0, :] + self._grid_c  # approximate LOO
+        return self._grid_x[vals.argmax(1)]
 
     def fit_batch(self, speeds_mps: Any, init_params: Any = None) -> GPBatchFit:
         """Fit one GP per row of ``speeds_mps``, vectorised over the rows.

@@ -183,20 +183,24 @@ class NegLOO:
         """Objective to *minimise* (-L, nats) and its gradient at ``x`` (B, p), sanitised.
 
         ``x`` holds the log-parameters ``(log gamma, log noise[, log s])`` per row. ``rows``
-        (bool mask) restricts the work to those rows on large batches; the others get
-        ``f = inf``, ``g = 0`` (the caller ignores them). A row whose value or gradient is not
-        finite gets ``f = inf`` (worse than anything) and ``g = 0``.
+        (bool mask) restricts the work to those rows when it leaves some out; the others get
+        ``f = inf``, ``g = 0`` (the caller ignores them). Every row's values depend on that row
+        alone (per-matrix linear algebra, row-wise reductions), so restricting changes no bit.
+        A row whose value or gradient is not finite gets ``f = inf`` (worse than anything) and
+        ``g = 0``.
         """
-        if rows is not None and rows.size > 64 and 2 * rows.sum() < rows.size:
-            idx = np.flatnonzero(rows)
-            fi, gi = _neg_loo_batch(self.d2, self.y3[idx], x[idx], self.s2_fixed, self.eye)
-            f = np.full(rows.size, np.inf)
-            g = np.zeros(x.shape)
-            f[idx] = fi
-            g[idx] = gi
-        else:
-            f, g = _neg_loo_batch(self.d2, self.y3, x, self.s2_fixed, self.eye)
-        return _sanitised(f, g)
+        if rows is None:
+            return _sanitised(*_neg_loo_batch(self.d2, self.y3, x, self.s2_fixed, self.eye))
+        idx = rows.nonzero()[0]
+        if idx.size == rows.size:
+            return _sanitised(*_neg_loo_batch(self.d2, self.y3, x, self.s2_fixed, self.eye))
+        fi, gi = _sanitised(*_neg_loo_batch(self.d2, self.y3[idx], x[idx], self.s2_fixed,
+                                            self.eye))
+        f = np.full(rows.size, np.inf)
+        g = np.zeros(x.shape)
+        f[idx] = fi
+        g[idx] = gi
+        return f, g
 
     def stacked(self, xa: np.ndarray, xb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The objective at two points per row in one call: rows of ``xa``, then rows of ``xb``."""
