@@ -88,14 +88,14 @@ def _neg_loo_batch(
     noise2 = np.exp(2.0 * x[:, 1])
     kinv = inv_stacked(kr + noise2[:, None, None] * eye)
     a = np.matmul(kinv, y3)  # (B, n, 1)
-    dg = kinv.reshape(bsize, n * n)[:, :: n + 1, None]  # (B, n, 1) diag(K^-1)
+    dg = kinv.diagonal(axis1=1, axis2=2)[:, :, None]  # (B, n, 1) diag(K^-1)
     b = a / dg
     ab = a * b  # a_i^2 / d_i
     f = 0.5 * (ab - np.log(dg)).sum((1, 2)) + (0.5 * n * _LOG_2PI)
     h2 = np.matmul(kinv, ((1.0 + ab) / dg) * kinv - 2.0 * (b * np.swapaxes(a, 1, 2)))
     g = np.empty((bsize, p))
     g[:, 0] = -(t1 * kr * h2).sum((1, 2))  # dK/dlog gamma = K_r D^2 / gamma^2 = -2 t1 K_r
-    g[:, 1] = noise2 * h2.reshape(bsize, n * n)[:, :: n + 1].sum(1)  # dK/dlog noise = 2 noise^2 I
+    g[:, 1] = noise2 * h2.trace(axis1=1, axis2=2)  # dK/dlog noise = 2 noise^2 I
     if p == 3:
         g[:, 2] = (kr * h2).sum((1, 2))  # dK/dlog s = 2 K_r
     return f, g
