@@ -462,7 +462,8 @@ class Plant:
             end_gaps = self.gaps_m()
         # (without a contact the end gaps are the gaps of the new state)
         np.minimum(self.min_gap_m[1:], end_gaps, out=self.min_gap_m[1:])
-        self.collision_time_s[1:] += contact[1:] * h
+        if contact.any():  # time in contact accrues only while some pair is in contact
+            self.collision_time_s[1:] += contact[1:] * h
 
     def _step_end(self, s: np.ndarray, new: np.ndarray) -> None:
         """``"end"``: at the first collision, freeze every vehicle at that instant."""
