@@ -541,7 +541,8 @@ def test_batch_warm_start_sequence_is_stable() -> None:
 
 
 def test_large_batch_uses_the_running_rows_only_and_matches_rows() -> None:
-    """Above 64 rows the objective is evaluated on the running rows only: same results."""
+    """The objective is evaluated on the running rows only (a large batch, few rows still
+    running): the same results as row by row."""
     braking = _braking_speeds()
     varying = np.stack([window(braking, k) for k in range(9, 19)])
     speeds = np.concatenate([np.full((70, 5), 27.0), varying])
