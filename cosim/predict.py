@@ -46,7 +46,7 @@ import numpy as np
 from .control.base import Belief
 from .network.beacon import Beacon
 from .network.channel import US_PER_S
-from .vehicle import euler_positions
+from .vehicle import euler_positions_of_speeds
 
 __all__ = ["Predictor"]
 
@@ -170,7 +170,7 @@ class Predictor:
         """Positions at k = 0..N from ``x0`` for the speeds ``v`` (k = 0..N) (forward Euler)."""
         x = np.empty(self.n + 1)
         x[0] = x0
-        x[1:] = euler_positions(x0, v[0], v[1:], self.step_s)
+        x[1:] = euler_positions_of_speeds(x0, v[:-1], self.step_s)
         return x
 
     def _hold(self, pkt: Beacon, age_us: int) -> Belief:

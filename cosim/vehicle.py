@@ -30,7 +30,8 @@ import numpy as np
 from scipy.linalg import expm
 
 __all__ = ["PlantParams", "Plant", "SubStepPaths", "COLLISION_ACTIONS", "exact_discretisation",
-           "euler_matrices", "euler_condensed", "euler_rollout", "euler_positions"]
+           "euler_matrices", "euler_condensed", "euler_rollout", "euler_positions",
+           "euler_positions_of_speeds"]
 
 COLLISION_ACTIONS = ("stop", "end", "ghost")
 """What a collision does (the plant's ``collision_action``, the key ``collision.action``)."""
@@ -156,7 +157,27 @@ def euler_positions(x0_m: float, v0_mps: float, plan_v_mps: np.ndarray,
     speeds = np.empty(len(plan_v_mps))  # v(0..N-1)
     speeds[0] = v0_mps
     speeds[1:] = plan_v_mps[:-1]
-    return x0_m + t_s * speeds.cumsum()
+    return euler_positions_of_speeds(x0_m, speeds, t_s)
+
+
+def euler_positions_of_speeds(x0_m: float, speeds_mps: np.ndarray, t_s: float) -> np.ndarray:
+    """The Euler model's positions at k = 1..N for the speeds at k = 0..N-1.
+
+    Parameters
+    ----------
+    x0_m : float
+        Position at k = 0 (m).
+    speeds_mps : ndarray, shape (N,)
+        The speeds v(0..N-1) (m/s).
+    t_s : float
+        Step (s).
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        x(k) = x(0) + t_s (v(0) + ... + v(k-1)), k = 1..N (m).
+    """
+    return x0_m + t_s * speeds_mps.cumsum()
 
 
 def _hermite(x0: np.ndarray, v0: np.ndarray, x1: np.ndarray, v1: np.ndarray, h_s: float,

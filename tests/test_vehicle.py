@@ -17,6 +17,7 @@ from cosim.vehicle import (
     euler_condensed,
     euler_matrices,
     euler_positions,
+    euler_positions_of_speeds,
     euler_rollout,
     exact_discretisation,
 )
@@ -232,3 +233,11 @@ def test_trace_profile_interpolates(tmp_path):
     f.write_text("time_s,speed_mps\n0,0\n10,20\n")
     prof = make_profile(LeaderConfig(profile="trace", trace_csv=str(f)))
     assert prof.speed_mps(5.0) == pytest.approx(10.0) and prof.initial_speed_mps == 0.0
+
+
+def test_euler_positions_are_those_of_the_speeds_v0_then_the_plan() -> None:
+    plan = np.array([20.0, 19.5, 19.0, 18.0])
+    x = euler_positions(100.0, 21.0, plan, 0.2)
+    np.testing.assert_array_equal(
+        x, euler_positions_of_speeds(100.0, np.array([21.0, 20.0, 19.5, 19.0]), 0.2))
+    np.testing.assert_allclose(x, [104.2, 108.2, 112.1, 115.9], rtol=0, atol=1e-12)
