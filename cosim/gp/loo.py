@@ -88,14 +88,14 @@ def _neg_loo_batch(
     noise2 = np.exp(2.0 * x[:, 1])
     kinv = inv_stacked(kr + noise2[:, None, None] * eye)
     a = np.matmul(kinv, y3)  # (B, n, 1)
-    dg = kinv.reshape(bsize, n * n)[:, :: n + 1, None]  # (B, n, 1) diag(K^-1)
+    dg = kinv.diagonal(axis1=1, axis2=2)[:, :, None]  # (B, n, 1) diag(K^-1)
     b = a / dg
     ab = a * b  # a_i^2 / d_i
     f = 0.5 * (ab - np.log(dg)).sum((1, 2)) + (0.5 * n * _LOG_2PI)
     h2 = np.matmul(kinv, ((1.0 + ab) / dg) * kinv - 2.0 * (b * np.swapaxes(a, 1, 2)))
     g = np.empty((bsize, p))
     g[:, 0] = -(t1 * kr * h2).sum((1, 2))  # dK/dlog gamma = K_r D^2 / gamma^2 = -2 t1 K_r
-    g[:, 1] = noise2 * h2.reshape(bsize, n * n)[:, :: n + 1].sum(1)  # dK/dlog noise = 2 noise^2 I
+    g[:, 1] = noise2 * h2.trace(axis1=1, axis2=2)  # dK/dlog noise = 2 noise^2 I
     if p == 3:
         g[:, 2] = (kr * h2).sum((1, 2))  # dK/dlog s = 2 K_r
     return f, g
@@ -183,20 +183,24 @@ class NegLOO:
         """Objective to *minimise* (-L, nats) and its gradient at ``x`` (B, p), sanitised.
 
         ``x`` holds the log-parameters ``(log gamma, log noise[, log s])`` per row. ``rows``
-        (bool mask) restricts the work to those rows on large batches; the others get
-        ``f = inf``, ``g = 0`` (the caller ignores them). A row whose value or gradient is not
-        finite gets ``f = inf`` (worse than anything) and ``g = 0``.
+        (bool mask) restricts the work to those rows when it leaves some out; the others get
+        ``f = inf``, ``g = 0`` (the caller ignores them). Every row's values depend on that row
+        alone (per-matrix linear algebra, row-wise reductions), so restricting changes no bit.
+        A row whose value or gradient is not finite gets ``f = inf`` (worse than anything) and
+        ``g = 0``.
         """
-        if rows is not None and rows.size > 64 and 2 * rows.sum() < rows.size:
-            idx = np.flatnonzero(rows)
-            fi, gi = _neg_loo_batch(self.d2, self.y3[idx], x[idx], self.s2_fixed, self.eye)
-            f = np.full(rows.size, np.inf)
-            g = np.zeros(x.shape)
-            f[idx] = fi
-            g[idx] = gi
-        else:
-            f, g = _neg_loo_batch(self.d2, self.y3, x, self.s2_fixed, self.eye)
-        return _sanitised(f, g)
+        if rows is None:
+            return _sanitised(*_neg_loo_batch(self.d2, self.y3, x, self.s2_fixed, self.eye))
+        idx = rows.nonzero()[0]
+        if idx.size == rows.size:
+            return _sanitised(*_neg_loo_batch(self.d2, self.y3, x, self.s2_fixed, self.eye))
+        fi, gi = _sanitised(*_neg_loo_batch(self.d2, self.y3[idx], x[idx], self.s2_fixed,
+                                            self.eye))
+        f = np.full(rows.size, np.inf)
+        g = np.zeros(x.shape)
+        f[idx] = fi
+        g[idx] = gi
+        return f, g
 
     def stacked(self, xa: np.ndarray, xb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The objective at two points per row in one call: rows of ``xa``, then rows of ``xb``."""
