@@ -2,10 +2,12 @@
 
 :class:`FollowerMLD` composes the build-time parts (:mod:`.layout`, :mod:`.cost`, :mod:`.rows`,
 :mod:`.presolve`) and owns the per-tick update, split by what it writes: the data vector theta
-and the events' std, the cost, the constraint matrix, the events' bounds, the presolve (the
-interval fixed point), the mode rows, the safety options' rows (the chance-set gap bound, the
-terminal safe-stopping row), the soft rows, the EB and comfort rows (and the EB hold rows).
-The row writers share one :class:`_Tick`: the tick's state and the bounds being written.
+and the events' std, the cost, the events' columns of the constraint matrix, the events'
+bounds, the presolve (the interval fixed point), the mode rows, the safety options' rows (the
+chance-set gap bound, the terminal safe-stopping row), the soft rows, the EB and comfort rows
+(and the EB hold rows). The row writers share one :class:`_Tick`: the tick's state, the
+variables' bounds and the values they compute, written into the problem at the end of the
+update (each array at once, through the positions of :class:`_Entries`).
 """
 
 from __future__ import annotations
@@ -36,12 +38,23 @@ __all__ = ["FollowerMLD"]
 
 _INF = math.inf
 
+_HL_BLOCKS = ("mode_v_lo", "mode_e_lo", "gap", "terminal", "speed_lo")
+"""The row blocks whose lower bounds the writers compute per tick (every other row's lower
+bound is its static bound minus its theta terms)."""
+
+_HU_BLOCKS = ("mode_v_hi", "mode_e_hi", "speed_hi", "eb", "eb_hold")
+"""The row blocks whose upper bounds the writers compute per tick."""
+
+_G_WRITERS = ("guard", "eb_mode", "eb_comfort", "eb_hold", "terminal")
+"""The writers of per-tick coefficients of the constraint matrix (see :class:`_Entries`)."""
+
 
 @dataclass(slots=True)
 class _Tick:
-    """One update's working data: the tick's state and the bounds being written (Python
-    floats: the writers' loops have length N, where numpy's per-call overhead costs more than
-    the arithmetic; copied into the problem at the end of the update).
+    """One update's working data: the tick's state, the variables' bounds and the values the
+    row writers compute (Python floats: the writers' loops have length N, where numpy's
+    per-call overhead costs more than the arithmetic; written into the problem at the end of
+    the update).
 
     Parameters
     ----------
@@ -51,19 +64,31 @@ class _Tick:
         Fix the modes the bounds decide and drop the rows they imply.
     ref_active : bool
         The reference predecessor's terms are in the problem.
+    sigma : list of float, length G
+        The events' std (zero with the events off).
     lt : list of float, length m_core
         The core rows' theta terms ``Lt theta``.
-    hl, hu : list of float, length m_core
-        The core rows' bounds (``lo - Lt theta``, ``hi - Lt theta`` before the writers).
+    xp_mean : list of float, length N - 1
+        The reference predecessor's mean position minus the constant of g(k), k = 1..N-1.
+    d_mean : list of float, length N
+        The same minus the constant of the gap d(k), k = 1..N.
+    w0 : float
+        The terminal row's w = v(N) + (a(N) + b) / f without the inputs and b / f.
     lb, ub : list of float
         The variables' bounds.
-    dv0, de0 : int
-        The modes at k = 0 (the moving guard, the EB mode).
     spread : list of float, length N
         The reference predecessor's largest position deviation over the events, k = 1..N
         (zero with the events off).
+    dv0, de0 : int
+        The modes at k = 0 (the moving guard, the EB mode).
     u_lo, u_hi : list of float, length N
         The presolved input bounds (with the safe-stopping cap on u(0)).
+    hl, hu : dict of str to list of float
+        The row bounds the writers compute, by block (:data:`_HL_BLOCKS`, :data:`_HU_BLOCKS`),
+        in the block's row order.
+    g : dict of str to list of float
+        The per-tick coefficients of G, by writer (:data:`_G_WRITERS`), in the order of
+        :class:`_Entries`.
     """
 
     v_mps: float
@@ -71,9 +96,11 @@ class _Tick:
     u_prev_mps2: float
     presolve: bool
     ref_active: bool
+    sigma: list[float]
     lt: list[float]
-    hl: list[float]
-    hu: list[float]
+    xp_mean: list[float]
+    d_mean: list[float]
+    w0: float
     lb: list[float]
     ub: list[float]
     spread: list[float]
@@ -81,35 +108,42 @@ class _Tick:
     de0: int = 0
     u_lo: list[float] = field(default_factory=list)
     u_hi: list[float] = field(default_factory=list)
+    hl: dict[str, list[float]] = field(default_factory=dict)
+    hu: dict[str, list[float]] = field(default_factory=dict)
+    g: dict[str, list[float]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
 class _Entries:
-    """Where the per-tick coefficients of the constraint matrix sit, by the writer that
-    produces them: positions in the column-major flat view of G (``qp.G.ravel(order="F")``),
-    in the order the writer lists its values (row k of a block at its k-th column; a block
-    the problem does not have is empty).
+    """Where the values the row writers compute go (the rest of the rows' data is static, or
+    the static bound minus the rows' theta terms, written by numpy at once).
 
     Parameters
     ----------
-    guard : ndarray of int
-        The moving guard's rows ``mode_v_hi``, then ``mode_v_lo``, at delta_v(1..N-1).
-    eb_mode : ndarray of int
-        The EB mode's rows ``mode_e_lo``, then ``mode_e_hi``, at delta_e(1..N-1).
-    eb_comfort : ndarray of int
-        The ``eb`` rows at delta_e(0..N-1), then at delta_v(0..N-1), the ``comfort_hi``,
-        then the ``comfort_lo`` rows at delta_e(0..N-1).
-    eb_hold : ndarray of int
-        The ``eb_hold`` rows at delta_e(0..N-1).
-    terminal_u : ndarray of int
-        The ``terminal`` row at u(0..N-1).
+    g : ndarray of int
+        Positions in the column-major flat view of G (``qp.G.ravel(order="F")``) of the
+        per-tick coefficients, by writer in the order of ``g_writers``, each writer's in the
+        order it lists them (row k of a block at its k-th column): ``guard``, the moving
+        guard's rows ``mode_v_hi``, then ``mode_v_lo``, at delta_v(1..N-1); ``eb_mode``, the
+        EB mode's rows ``mode_e_lo``, then ``mode_e_hi``, at delta_e(1..N-1); ``eb_comfort``,
+        the ``eb`` rows at delta_e(0..N-1), then at delta_v(0..N-1), the ``comfort_hi``, then
+        the ``comfort_lo`` rows at delta_e(0..N-1); ``eb_hold``, the ``eb_hold`` rows at
+        delta_e(0..N-1); ``terminal``, the ``terminal`` row at u(0..N-1).
+    g_writers : tuple of str
+        The writers of :data:`_G_WRITERS` with entries in this problem.
+    hl, hu : ndarray of int
+        The rows whose lower (upper) bounds the writers compute: the blocks of ``hl_blocks``
+        (``hu_blocks``) in that order.
+    hl_blocks, hu_blocks : tuple of str
+        The blocks of :data:`_HL_BLOCKS` (:data:`_HU_BLOCKS`) with rows in this problem.
     """
 
-    guard: np.ndarray
-    eb_mode: np.ndarray
-    eb_comfort: np.ndarray
-    eb_hold: np.ndarray
-    terminal_u: np.ndarray
+    g: np.ndarray
+    g_writers: tuple[str, ...]
+    hl: np.ndarray
+    hl_blocks: tuple[str, ...]
+    hu: np.ndarray
+    hu_blocks: tuple[str, ...]
 
     @classmethod
     def create(cls, rows: dict[str, np.ndarray], lay: Layout, n_rows: int) -> _Entries:
@@ -120,12 +154,65 @@ class _Entries:
                                    else rows[kind] for kind, cols in blocks])
 
         de, dv = lay.ide, lay.idv
-        return cls(guard=at(("mode_v_hi", dv[1:]), ("mode_v_lo", dv[1:])),
-                   eb_mode=at(("mode_e_lo", de[1:]), ("mode_e_hi", de[1:])),
-                   eb_comfort=at(("eb", de), ("eb", dv), ("comfort_hi", de),
-                                 ("comfort_lo", de)),
-                   eb_hold=at(("eb_hold", de)),
-                   terminal_u=at(("terminal", lay.iu)))
+        g = {"guard": at(("mode_v_hi", dv[1:]), ("mode_v_lo", dv[1:])),
+             "eb_mode": at(("mode_e_lo", de[1:]), ("mode_e_hi", de[1:])),
+             "eb_comfort": at(("eb", de), ("eb", dv), ("comfort_hi", de), ("comfort_lo", de)),
+             "eb_hold": at(("eb_hold", de)),
+             "terminal": at(("terminal", lay.iu))}
+        g_writers = tuple(w for w in _G_WRITERS if g[w].size)
+        hl_blocks = tuple(kind for kind in _HL_BLOCKS if rows[kind].size)
+        hu_blocks = tuple(kind for kind in _HU_BLOCKS if rows[kind].size)
+
+        def joined(parts: list[np.ndarray]) -> np.ndarray:
+            return np.concatenate(parts) if parts else np.zeros(0, dtype=int)
+
+        return cls(g=joined([g[w] for w in g_writers]), g_writers=g_writers,
+                   hl=joined([rows[kind] for kind in hl_blocks]), hl_blocks=hl_blocks,
+                   hu=joined([rows[kind] for kind in hu_blocks]), hu_blocks=hu_blocks)
+
+
+@dataclass(frozen=True, slots=True)
+class _ThetaTerms:
+    """The tick's affine functions of theta stacked into one matrix (one product per tick).
+
+    Parameters
+    ----------
+    matrix : ndarray, shape (n, n_theta)
+        The maps, in the order below.
+    rows : slice
+        The core rows' terms ``Lt theta``.
+    xp_mean : slice
+        The reference predecessor's mean position minus the constant of g(k), k = 1..N-1
+        (the presolve's bounds of g).
+    d_mean : slice
+        The same minus the constant of the gap d(k), k = 1..N (the soft gap rows).
+    g0 : int
+        The EB-mode expression g(0) (the mode at k = 0; zero without a reference).
+    w0 : int
+        The terminal row's w = v(N) + (a(N) + b) / f without the inputs and b / f (zero
+        without the terminal row).
+    residuals : slice
+        The cost's residuals at u = 0, e = 0 (``Rt theta``); last: the terms before it are
+        read as Python floats.
+    """
+
+    matrix: np.ndarray
+    rows: slice
+    xp_mean: slice
+    d_mean: slice
+    g0: int
+    w0: int
+    residuals: slice
+
+    @classmethod
+    def stack(cls, rows: np.ndarray, xp_mean: np.ndarray, d_mean: np.ndarray,
+              g0: np.ndarray, w0: np.ndarray, residuals: np.ndarray) -> _ThetaTerms:
+        """Stack the maps (matrices of n_theta columns; ``g0``, ``w0``: vectors)."""
+        blocks = (rows, xp_mean, d_mean, g0[None, :], w0[None, :], residuals)
+        ends = np.cumsum([b.shape[0] for b in blocks]).tolist()
+        s = [slice(start, end) for start, end in zip([0] + ends[:-1], ends, strict=True)]
+        return cls(matrix=np.vstack(blocks), rows=s[0], xp_mean=s[1], d_mean=s[2],
+                   g0=s[3].start, w0=s[4].start, residuals=s[5])
 
 
 def _box_range(coef: list[float], lo: list[float], hi: list[float],
@@ -140,6 +227,13 @@ def _box_range(coef: list[float], lo: list[float], hi: list[float],
             low += c * hi_k
             high += c * lo_k
     return low, high
+
+
+def _as_slice(index: np.ndarray) -> slice:
+    """The slice of a contiguous ascending index range."""
+    out = slice(int(index[0]), int(index[-1]) + 1)
+    assert np.array_equal(np.arange(out.start, out.stop), index)
+    return out
 
 
 class FollowerMLD:
@@ -200,6 +294,7 @@ class FollowerMLD:
         cost = cost_residuals(lay, prm, self.vehicle, self.in_neighbors, self.ref, ego, xb, vb,
                               self._g_expr)
         self._R, self._Rt, self._w_base = cost.R, cost.Rt, cost.weights
+        self._R2T = np.ascontiguousarray(2.0 * cost.R.T)  # c's u/e part is R2T (w r0), scaled
         # whose belief each residual needs, as a position in the tick's "heard" vector
         # [always, the reference predecessor, the other in-neighbours in order], and the
         # Hessian of each one's residuals (P's u/e block with unit events: their sum over
@@ -217,6 +312,8 @@ class FollowerMLD:
         # ---- constraint rows: lo <= L [u; e] + (s, delta terms) + Lt theta <= hi ------------
         rows = constraint_rows(lay, prm, ego, self._d_expr, self._g_expr, self.ref is not None)
         self._L, self._Lt, self._lo, self._hi = rows.L, rows.Lt, rows.lo, rows.hi
+        self._L_e = np.ascontiguousarray(rows.L[:, N:])  # the e columns (unit events)
+        self._lo_rows, self._hi_rows = rows.lo.tolist(), rows.hi.tolist()
         self._row_slices = rows.slices
         self.m_core = rows.m
         # sides of each row that can ever be finite (the export's fixed row structure)
@@ -248,14 +345,25 @@ class FollowerMLD:
         self._e_range = (float(self.grid[0]), float(self.grid[-1]))
         self._t_range = (float(self.neg_log_p.min()), float(self.neg_log_p.max()))
         self._t_centre = float(self.neg_log_p[self.M // 2])  # the centre cell's -ln p
+        # the variables' bounds with the events off (e = 0, t at the centre cell's -ln p); the
+        # update starts from them (and writes u, the modes and the slacks' upper bounds)
+        lb, ub = self.qp.lb.copy(), self.qp.ub.copy()
+        lb[self.ie] = ub[self.ie] = 0.0
+        lb[self.it] = ub[self.it] = self._t_centre
+        self._lb_off, self._ub_off = lb.tolist(), ub.tolist()
         # g(k) = x_p(k) - x(k) - (1 + m) tau v(k) - const, k = 1..N-1, and the gap d(k) =
         # x_p(k) - x(k) - l_v - m (tau v(k) + d_s + l_v), k = 1..N: the mean of x_p(k) (minus
         # the constant) as a map of theta, its spread over the events as a map of sigma
-        self._xp_mean_map, self._d_mean_map, self._spread_map = predecessor_maps(
+        xp_mean_map, d_mean_map, self._spread_map = predecessor_maps(
             lay, prm, self.n_unheard, self.grid)
         self._g_cm = (1 + self.n_unheard) * prm.headway_s
         self._d_cm = self.n_unheard * prm.headway_s
         self._prepare_safety(ego)
+        no_map = np.zeros(self.n_theta)
+        self._terms = _ThetaTerms.stack(
+            rows=self._Lt, xp_mean=xp_mean_map, d_mean=d_mean_map,
+            g0=self._g_expr[0].ct if self.ref is not None else no_map,
+            w0=self._cw_t if self._terminal else no_map, residuals=self._Rt)
 
     def _prepare_safety(self, ego: tuple) -> None:
         """The constants of the safety options' per-tick work (docs/smpc.md)."""
@@ -293,6 +401,12 @@ class FollowerMLD:
         self.n_theta = lay.n_theta
         self._theta = np.zeros(lay.n_theta)
         self._theta[0] = 1.0
+        # theta's blocks as slices (each a contiguous range) and the first index of each
+        # variable block
+        self._th_mu_s = _as_slice(lay.th_mu)
+        self._th_nb_s = tuple((i, i0, _as_slice(iv)) for i, (i0, iv) in lay.th_nb.items())
+        self._o_e, self._o_t = int(lay.ie[0]), int(lay.it[0])
+        self._o_de, self._o_dv = int(lay.ide[0]), int(lay.idv[0])
 
     # ------------------------------------------------------------------------------------------
     # per tick
@@ -324,19 +438,27 @@ class FollowerMLD:
         TickData
         """
         beliefs = beliefs or {}
-        ref_active, events_active, heard = self._write_theta(v_mps, a_mps2, u_prev_mps2, x_m,
-                                                             beliefs)
-        self._write_cost(heard)
-        lt = self._write_row_matrix()
-        qp = self.qp
+        ref_active, events_active, sigma, heard = self._write_theta(v_mps, a_mps2, u_prev_mps2,
+                                                                    x_m, beliefs)
+        T, qp, m = self._terms, self.qp, self.m_core
+        terms = T.matrix.dot(self._theta)
+        self._write_cost(heard, terms[T.residuals])
+        self._write_event_columns(events_active)
+        # every row's bounds: the static ones minus the theta terms (the writers' rows are
+        # overwritten at the end)
+        np.subtract(self._lo, terms[T.rows], out=qp.hl[:m])
+        np.subtract(self._hi, terms[T.rows], out=qp.hu[:m])
+        values = terms[:T.residuals.start].tolist()
         t = _Tick(v_mps=v_mps, a_mps2=a_mps2, u_prev_mps2=u_prev_mps2, presolve=presolve,
-                  ref_active=ref_active, lt=lt.tolist(),
-                  hl=(self._lo - lt).tolist(), hu=(self._hi - lt).tolist(),
-                  lb=qp.lb.tolist(), ub=qp.ub.tolist(),
-                  spread=self._spread_map.dot(self._sigma).tolist())
-        self._event_bounds(t)
+                  ref_active=ref_active, sigma=sigma, lt=values[T.rows],
+                  xp_mean=values[T.xp_mean], d_mean=values[T.d_mean], w0=values[T.w0],
+                  lb=self._lb_off.copy(), ub=self._ub_off.copy(),
+                  spread=(self._spread_map.dot(self._sigma).tolist() if events_active
+                          else [0.0] * self.N))
+        if events_active:
+            self._event_bounds(t)
         t.dv0 = 1 if v_mps > self._vthr else 0
-        if ref_active and float(self._g_expr[0].ct.dot(self._theta)) <= 0.0:
+        if ref_active and values[T.g0] <= 0.0:
             t.de0 = 1
         cap, eb_stop = _INF, False
         if self.params.smpc.safe_stop:
@@ -353,19 +475,23 @@ class FollowerMLD:
         t.lb[:N] = t.u_lo  # u is the first N variables
         t.ub[:N] = t.u_hi
         self._guard_rows(t, bounds)
-        self._eb_mode_rows(t, bounds)
         gap_dev, terminal_off = None, True
-        if ref_active and self._chance:
-            gap_dev = self._chance_rows(t)
-        if ref_active and self._terminal:
-            terminal_off = self._terminal_row(t, beliefs[self.ref], gap_dev)
+        if ref_active:
+            self._eb_mode_rows(t, bounds)
+            if self._chance:
+                gap_dev = self._chance_bound.deficits(t.sigma)
+            if self._terminal:
+                terminal_off = self._terminal_row(t, beliefs[self.ref], gap_dev)
+        else:
+            self._drop_reference_rows(t)
         self._soft_rows(t, bounds, gap_dev, terminal_off)
         self._eb_comfort_rows(t)
         if self._hold:
             self._eb_hold_rows(t)
-        m = self.m_core
-        qp.hl[:m] = t.hl
-        qp.hu[:m] = t.hu
+        E = self._entries
+        qp.hl[E.hl] = [h for kind in E.hl_blocks for h in t.hl[kind]]
+        qp.hu[E.hu] = [h for kind in E.hu_blocks for h in t.hu[kind]]
+        self._Gflat[E.g] = [c for w in E.g_writers for c in t.g[w]]
         qp.lb[:] = t.lb
         qp.ub[:] = t.ub
         self._tick = TickData(v0_mps=float(v_mps), a0_mps2=float(a_mps2),
@@ -389,9 +515,8 @@ class FollowerMLD:
                              prm.smpc.safe_stop_margin_m)
 
     def _write_theta(self, v_mps: float, a_mps2: float, u_prev_mps2: float, x_m: float,
-                     beliefs: dict[int, Belief]) -> tuple[bool, bool, np.ndarray]:
-        """theta and the events' std sigma (zero unless the reference predecessor's belief is
-        uncertain) from the tick's data.
+                     beliefs: dict[int, Belief]) -> tuple[bool, bool, list[float], np.ndarray]:
+        """theta and the events' std sigma from the tick's data.
 
         Returns
         -------
@@ -399,77 +524,78 @@ class FollowerMLD:
             The reference predecessor's belief is there.
         events_active : bool
             Its speed forecast is uncertain (sigma not all zero).
+        sigma : list of float, length G
+            The events' std (also written into ``_sigma``, the e columns' scale): the
+            reference predecessor's speed forecast std at k = 0..G-1 when it is uncertain
+            (some std > 0), else zero.
         heard : ndarray of float
             1.0 where the belief is there, else 0.0: [always 1.0, the reference predecessor,
             the other in-neighbours in order] (the cost's residuals of the others dropped).
         """
-        N = self.N
+        n = self.N + 1
         theta = self._theta
         theta[TH_V0] = v_mps
         theta[TH_A0] = a_mps2
         theta[TH_UPREV] = u_prev_mps2
         ref_b = beliefs.get(self.ref) if self.ref is not None else None
         ref_active = ref_b is not None and ref_b.source != "none"
+        sigma, events_active = [0.0] * self.G, False
         if ref_active:
             theta[TH_XP0] = ref_b.x_m[0] - x_m
-            theta[self._th_mu] = ref_b.v_mps[: N + 1]
-            sigma = ref_b.v_std_mps[: self.G]
-            events_active = bool((sigma > 0.0).any())
-            self._sigma[:] = sigma if events_active else 0.0
+            theta[self._th_mu_s] = ref_b.v_mps[:n]
+            std = ref_b.v_std_mps[:self.G].tolist()
+            if max(std) > 0.0:  # (a std is >= 0)
+                sigma, events_active = std, True
         else:
             theta[TH_XP0] = 0.0
-            theta[self._th_mu] = v_mps
-            events_active = False
-            self._sigma[:] = 0.0
-        heard = [True, ref_active]
-        for i in self.others:
-            i0, iv = self._th_nb[i]
+            theta[self._th_mu_s] = v_mps
+        self._sigma[:] = sigma
+        heard = [1.0, 1.0 if ref_active else 0.0]
+        for i, i0, iv in self._th_nb_s:
             b = beliefs.get(i)
-            heard.append(b is not None and b.source != "none")
+            heard.append(1.0 if b is not None and b.source != "none" else 0.0)
             if b is not None:
                 theta[i0] = b.x_m[0] - x_m
-                theta[iv] = b.v_mps[: N + 1]
+                theta[iv] = b.v_mps[:n]
             else:
                 theta[i0] = 0.0
                 theta[iv] = v_mps
-        return ref_active, events_active, np.array(heard, dtype=float)
+        return ref_active, events_active, sigma, np.array(heard)
 
-    def _write_cost(self, heard: np.ndarray) -> None:
+    def _write_cost(self, heard: np.ndarray, r0: np.ndarray) -> None:
         """P's u/e block, c's u/e part and the dropped constant, from the residuals of the
-        beliefs heard (the others' weights are 0) with e scaled by the events' std."""
+        beliefs heard (the others' weights are 0) with e scaled by the events' std; ``r0``:
+        the residuals at u = 0, e = 0."""
         nuv, scale = self._nuv, self._scale
-        r0 = self._Rt.dot(self._theta)  # the residuals at u = 0, e = 0
         wr0 = self._w_base * heard[self._owner] * r0
         P_unit = heard.dot(self._P_parts).reshape(nuv, nuv)
-        self.qp.P[:nuv, :nuv] = P_unit * scale[:, None] * scale
-        self.qp.c[:nuv] = scale * (2.0 * self._R.T.dot(wr0))
+        np.multiply(P_unit, np.multiply.outer(scale, scale), out=self.qp.P[:nuv, :nuv])
+        np.multiply(scale, self._R2T.dot(wr0), out=self.qp.c[:nuv])
         self._const = float(wr0.dot(r0))
 
-    def _write_row_matrix(self) -> np.ndarray:
-        """G's u/e block (e scaled by the events' std); returns the rows' theta terms."""
-        self.qp.G[:self.m_core, :self._nuv] = self._L * self._scale
-        return self._Lt.dot(self._theta)
+    def _write_event_columns(self, events_active: bool) -> None:
+        """G's e columns: the rows' unit-event coefficients scaled by the events' std (zero with
+        the events off; the u columns are static, but for the terminal row's)."""
+        G_e = self.qp.G[:self.m_core, self.N:self._nuv]
+        if events_active:
+            np.multiply(self._L_e, self._sigma, out=G_e)
+        else:
+            G_e.fill(0.0)
 
     def _event_bounds(self, t: _Tick) -> None:
-        """The bounds of e and t: the grid where the events are on, else the centre cell (an
-        event on a step with zero std changes nothing but its probability: the centre cell,
-        the most probable, is optimal)."""
-        o_e, o_t = int(self.ie[0]), int(self.it[0])
-        for k, sk in enumerate(self._sigma.tolist()):
-            if sk == 0.0:
-                t.lb[o_e + k] = t.ub[o_e + k] = 0.0
-                t.lb[o_t + k] = t.ub[o_t + k] = self._t_centre
-            else:
+        """The bounds of e and t with the events on: the grid where the std is not zero (on a
+        step with zero std an event changes nothing but its probability: the centre cell, the
+        most probable, is optimal, the events-off bounds ``t`` starts from)."""
+        o_e, o_t = self._o_e, self._o_t
+        for k, sk in enumerate(t.sigma):
+            if sk != 0.0:
                 t.lb[o_e + k], t.ub[o_e + k] = self._e_range
                 t.lb[o_t + k], t.ub[o_t + k] = self._t_range
 
     def _presolve(self, t: _Tick, presolve: bool) -> PresolveBounds:
         """The interval fixed point of :mod:`.presolve` from the tick's modes at k = 0."""
-        if t.ref_active:
-            # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
-            xp = (self._xp_mean_map.dot(self._theta).tolist(), t.spread[:-1])
-        else:
-            xp = None
+        # interval bound: g = x_p - x - (1 + m) tau v - const (x_p: mean +- the events)
+        xp = (t.xp_mean, t.spread[:-1]) if t.ref_active else None
         v_one = self._vthr + MODE_MARGIN
         if self._monotone:
             return presolve_sweep(self._iv, t.v_mps, t.a_mps2, t.u_prev_mps2, t.dv0, t.de0, xp,
@@ -478,7 +604,7 @@ class FollowerMLD:
         lt = np.array(t.lt)
         guard_rows = (self._L[rv] * self._scale, lt[rv])
         gap_rows = (self._L[rg] * self._scale, lt[rg]) if t.ref_active else None
-        o_e, N = int(self.ie[0]), self.N
+        o_e, N = self._o_e, self.N
         return presolve_iterated(self._iv, t.v_mps, t.a_mps2, t.u_prev_mps2, t.dv0, t.de0, xp,
                                  presolve, v_one, self._g_cm, guard_rows, gap_rows,
                                  t.lb[o_e:o_e + N], t.ub[o_e:o_e + N])
@@ -488,143 +614,154 @@ class FollowerMLD:
         the modes the bounds decide fixed (their rows then implied and dropped)."""
         vthr = self._vthr
         v_one, v_zero = vthr + MODE_MARGIN, vthr - MODE_MARGIN
-        m_hi = [v - vthr if v > vthr else 0.0 for v in bounds.guard_hi]
-        m_lo = [v - vthr if v < vthr else 0.0 for v in bounds.guard_lo]
-        self._Gflat[self._entries.guard] = [-m for m in m_hi] + m_lo
-        o = int(self.idv[0])
+        o = self._o_dv
         t.lb[o] = t.ub[o] = float(t.dv0)
-        rows = zip(self._rows["mode_v_hi"], self._rows["mode_v_lo"], m_lo, bounds.guard_lo,
+        hu, hl, coef_hi, coef_lo = [], [], [], []
+        rows = zip(self._rows["mode_v_hi"], self._rows["mode_v_lo"], bounds.guard_lo,
                    bounds.guard_hi, strict=True)
-        for i, (r_hi, r_lo, ml, vl, vh) in enumerate(rows, start=o + 1):
-            t.hu[r_hi] = vthr - t.lt[r_hi]
-            t.hl[r_lo] = ml + vthr - t.lt[r_lo]
+        for i, (r_hi, r_lo, vl, vh) in enumerate(rows, start=o + 1):
+            m_lo = vl - vthr if vl < vthr else 0.0
+            coef_hi.append(vthr - vh if vh > vthr else 0.0)  # -M of v <= thr + M delta_v
+            coef_lo.append(m_lo)
             one, zero = t.presolve and vl > v_one, t.presolve and vh < v_zero
             t.lb[i] = 1.0 if one else 0.0
             t.ub[i] = 0.0 if zero else 1.0
             if one or zero:  # the mode rows are then implied by the bounds that fixed it
-                t.hu[r_hi] = _INF
-                t.hl[r_lo] = -_INF
+                hu.append(_INF)
+                hl.append(-_INF)
+            else:
+                hu.append(vthr - t.lt[r_hi])
+                hl.append(m_lo + vthr - t.lt[r_lo])
+        t.hu["mode_v_hi"], t.hl["mode_v_lo"] = hu, hl
+        t.g["guard"] = coef_hi + coef_lo
 
     def _eb_mode_rows(self, t: _Tick, bounds: PresolveBounds) -> None:
-        """The EB mode's rows at k = 1..N-1 as the guard's (from the bounds of g); without the
-        reference predecessor its rows (and the gap and terminal rows) dropped, the modes 0."""
-        o = int(self.ide[0])
-        if not t.ref_active:
-            for i in range(o, o + self.N):
-                t.lb[i] = t.ub[i] = 0.0
-            for kind in ("gap", "mode_e_lo", "mode_e_hi", "terminal"):
-                for r in self._rows[kind]:
-                    t.hl[r] = -_INF
-                    t.hu[r] = _INF
-            return
-        m_hi = [g if g > 0.0 else 0.0 for g in bounds.g_hi]
-        m_lo = [-g if g < 0.0 else 0.0 for g in bounds.g_lo]
-        self._Gflat[self._entries.eb_mode] = m_lo + m_hi
+        """The EB mode's rows at k = 1..N-1 as the guard's (from the bounds of g)."""
+        o = self._o_de
         t.lb[o] = t.ub[o] = float(t.de0)
-        rows = zip(self._rows["mode_e_lo"], self._rows["mode_e_hi"], m_hi, bounds.g_lo,
-                   bounds.g_hi, strict=True)
-        for i, (r_lo, r_hi, mh, gl, gh) in enumerate(rows, start=o + 1):
-            t.hu[r_hi] = mh - t.lt[r_hi]
+        hl, hu, coef_lo, coef_hi = [], [], [], []
+        rows = zip(self._rows["mode_e_lo"], self._rows["mode_e_hi"], bounds.g_lo, bounds.g_hi,
+                   strict=True)
+        for i, (r_lo, r_hi, gl, gh) in enumerate(rows, start=o + 1):
+            m_hi = gh if gh > 0.0 else 0.0
+            coef_lo.append(-gl if gl < 0.0 else 0.0)
+            coef_hi.append(m_hi)
             one, zero = t.presolve and gh < -MODE_MARGIN, t.presolve and gl > MODE_MARGIN
             t.lb[i] = 1.0 if one else 0.0
             t.ub[i] = 0.0 if zero else 1.0
             if one or zero:  # implied by the bounds that fixed the mode
-                t.hl[r_lo] = -_INF
-                t.hu[r_hi] = _INF
+                hl.append(-_INF)
+                hu.append(_INF)
+            else:
+                hl.append(self._lo_rows[r_lo] - t.lt[r_lo])
+                hu.append(m_hi - t.lt[r_hi])
+        t.hl["mode_e_lo"], t.hu["mode_e_hi"] = hl, hu
+        t.g["eb_mode"] = coef_lo + coef_hi
 
-    def _chance_rows(self, t: _Tick) -> list[float]:
-        """d(k) >= 0 for the worst event sequence of the chance set: the gap rows' bound is
-        raised by the largest deficit of the predecessor's position. Returns the deficits,
-        k = 1..N."""
-        deficits = self._chance_bound.deficits(self._sigma.tolist())
-        for r, dk in zip(self._rows["gap"], deficits, strict=True):
-            t.hl[r] += dk
-        return deficits
+    def _drop_reference_rows(self, t: _Tick) -> None:
+        """Without the reference predecessor's belief: its rows dropped (the gap, the EB mode's
+        and the terminal rows), the EB modes 0 (the EB mode's coefficients 0, the terminal
+        row's the static ones)."""
+        o, N, rows = self._o_de, self.N, self._rows
+        t.lb[o:o + N] = t.ub[o:o + N] = [0.0] * N
+        for kind in ("gap", "mode_e_lo", "terminal"):
+            t.hl[kind] = [-_INF] * len(rows[kind])
+        t.hu["mode_e_hi"] = [_INF] * len(rows["mode_e_hi"])
+        t.g["eb_mode"] = [0.0] * (len(rows["mode_e_lo"]) + len(rows["mode_e_hi"]))
+        if self._terminal:
+            t.g["terminal"] = self._Lterm_u
 
     def _terminal_row(self, t: _Tick, ref_belief: Belief, gap_dev: list[float] | None) -> bool:
         """The terminal safe-stopping row: d(N) + v_p,lo(N)^2 / (2 b_p) - (alpha w + beta)
         + s >= margin, ``alpha w + beta`` the secant of the ego's stopping distance over the
         interval of w = v(N) + (a(N) + b) / f on the presolved input box (the same box, the
-        same row, with the presolve off). Writes its u coefficients and its bound; returns
-        True when the bounds imply it (dropped)."""
-        N, r = self.N, self._r_term
+        same row, with the presolve off). Writes its u coefficients and its bound (raised by
+        the chance set's deficit ``gap_dev`` at k = N); returns True when the bounds imply it
+        (dropped)."""
+        N = self.N
         if t.presolve:
             u_lo, u_hi = t.u_lo, t.u_hi
         else:
             box = self._presolve(t, True)
             u_lo, u_hi = box.u_lo, box.u_hi
-        w0 = float(self._cw_t.dot(self._theta)) + self._w_const  # w's part without the inputs
+        w0 = t.w0 + self._w_const  # w's part without the inputs
         w_lo, w_hi = _box_range(self._cw_u, u_lo, u_hi, w0)
         alpha, beta = stop_secant(w_lo, w_hi, self._b_ego)
         gu = [lt - alpha * c for lt, c in zip(self._Lterm_u, self._cw_u, strict=True)]
-        self._Gflat[self._entries.terminal_u] = gu
+        t.g["terminal"] = gu
         # the predecessor's stopping distance from its lowest speed (mean - span std, >= 0)
         vpl = max(float(self._theta[self._th_mu[N]])
                   - self._span * float(ref_belief.v_std_mps[N]), 0.0)
-        bound = (self.params.smpc.terminal_margin_m - t.lt[r] + alpha * w0 + beta
+        bound = (self.params.smpc.terminal_margin_m - t.lt[self._r_term] + alpha * w0 + beta
                  - vpl * vpl / (2.0 * self._b_pred))
         if gap_dev is not None:
             bound += gap_dev[N - 1]
-        t.hl[r] = bound
-        if not t.presolve:
-            return False
-        low = _box_range(gu, u_lo, u_hi, 0.0)[0]
-        if gap_dev is None:  # the events' box (nominal reading)
-            low -= t.spread[N - 1]
-        if low > bound:  # implied by the bounds
-            t.hl[r] = -_INF
-            return True
-        return False
+        implied = False
+        if t.presolve:
+            low = _box_range(gu, u_lo, u_hi, 0.0)[0]
+            if gap_dev is None:  # the events' box (nominal reading)
+                low -= t.spread[N - 1]
+            implied = low > bound
+        t.hl["terminal"] = [-_INF if implied else bound]
+        return implied
 
     def _soft_rows(self, t: _Tick, bounds: PresolveBounds, gap_dev: list[float] | None,
                    terminal_off: bool) -> None:
-        """Soft constraints whose rows the bounds already satisfy: rows dropped, slack fixed
-        to 0 (with no row left its only term is its penalty, so 0 is its optimum).
-        ``gap_dev``: the gap rows' position deficit (None: the events' spread);
-        ``terminal_off``: no terminal row left on the gap slack."""
+        """The soft rows' bounds (the speed rows', the gap rows' with the reference: raised by
+        the chance set's deficits ``gap_dev``, None: the nominal reading); rows the bounds
+        already satisfy dropped, a slack without rows left fixed to 0 (its only term is then
+        its penalty, so 0 is its optimum). ``terminal_off``: no terminal row left on the gap
+        slack."""
+        lt, lo, hi, rows = t.lt, self._lo_rows, self._hi_rows, self._rows
+        speed_lo = [lo[r] - lt[r] for r in rows["speed_lo"]]
+        speed_hi = [hi[r] - lt[r] for r in rows["speed_hi"]]
+        if t.ref_active:
+            gap = [lo[r] - lt[r] for r in rows["gap"]]
+            if gap_dev is not None:
+                gap = [g + dk for g, dk in zip(gap, gap_dev, strict=True)]
         sv_off = s_off = False
         if t.presolve:
             vmax = self.params.speed_max_mps
             v_lo, v_hi = bounds.v_lo[1:], bounds.v_hi[1:]  # k = 1..N
             sv_off = True
-            for r_lo, r_hi, vl, vh in zip(self._rows["speed_lo"], self._rows["speed_hi"],
-                                          v_lo, v_hi, strict=True):
+            for k, (vl, vh) in enumerate(zip(v_lo, v_hi, strict=True)):
                 if vl > 0.0:
-                    t.hl[r_lo] = -_INF
+                    speed_lo[k] = -_INF
                 else:
                     sv_off = False
                 if vh < vmax:
-                    t.hu[r_hi] = _INF
+                    speed_hi[k] = _INF
                 else:
                     sv_off = False
             s_off = True
             if t.ref_active:
-                d_mean = self._d_mean_map.dot(self._theta).tolist()
                 spread = gap_dev if gap_dev is not None else t.spread
-                rows = zip(self._rows["gap"], d_mean, spread, bounds.x_hi[1:], v_hi,
-                           strict=True)
-                for r, dm, ds, xh, vh in rows:
+                box = zip(t.d_mean, spread, bounds.x_hi[1:], v_hi, strict=True)
+                for k, (dm, ds, xh, vh) in enumerate(box):
                     if dm - ds - xh - self._d_cm * vh > 0.0:  # d(k) > 0 over the box
-                        t.hl[r] = -_INF
+                        gap[k] = -_INF
                     else:
                         s_off = False
                 s_off = s_off and terminal_off
-        t.lb[self.i_sv] = 0.0
+        t.hl["speed_lo"], t.hu["speed_hi"] = speed_lo, speed_hi
+        if t.ref_active:
+            t.hl["gap"] = gap
         t.ub[self.i_sv] = 0.0 if sv_off else _INF
-        t.lb[self.i_s] = 0.0
         t.ub[self.i_s] = 0.0 if s_off else _INF
 
     def _eb_comfort_rows(self, t: _Tick) -> None:
         """The EB rows (u = u_min in EB while moving) and the comfort rows' big-M values."""
         prm = self.params
         ts, umin, umax = prm.step_s, prm.input_min_mps2, prm.input_max_mps2
-        o_de, o_dv = int(self.ide[0]), int(self.idv[0])
+        o_de, o_dv = self._o_de, self._o_dv
         # -- emergency braking forces u = u_min: u(k) <= u_min + D_k (2 - delta_e - delta_v)
         d = [u - umin for u in t.u_hi]
+        hu = []
         for k, (r, dk) in enumerate(zip(self._rows["eb"], d, strict=True)):
             # with either mode fixed to 0 the row reads u(k) <= u_hi(k): implied
             implied = t.presolve and (t.ub[o_de + k] == 0.0 or t.ub[o_dv + k] == 0.0)
-            t.hu[r] = _INF if implied else umin + 2.0 * dk - t.lt[r]
+            hu.append(_INF if implied else umin + 2.0 * dk - t.lt[r])
+        t.hu["eb"] = hu
         # -- comfort rows, relaxed by delta_e (big-M from the input bounds); while moving, EB
         # mode means u = u_min: the upper comfort bound then holds by itself, so it needs no
         # relaxation (exact, and a much tighter relaxation)
@@ -633,21 +770,23 @@ class FollowerMLD:
         for u_lo, u_hi, moving in zip(t.u_lo, t.u_hi, t.lb[o_dv:o_dv + self.N], strict=True):
             up = u_hi - prev_lo - ts * umax
             down = ts * umin - (umin - prev_hi)
-            m_up.append(up if up > 0.0 and moving != 1.0 else 0.0)
+            m_up.append(-up if up > 0.0 and moving != 1.0 else 0.0)
             m_down.append(down if down > 0.0 else 0.0)
             prev_lo, prev_hi = u_lo, u_hi
-        self._Gflat[self._entries.eb_comfort] = d + d + [-m for m in m_up] + m_down
+        t.g["eb_comfort"] = d + d + m_up + m_down
 
     def _eb_hold_rows(self, t: _Tick) -> None:
         """EB never accelerates, also below the moving guard: u(k) <= M_k (1 - delta_e(k)),
         M_k = max(u_hi(k), 0); implied (dropped) where delta_e(k) is fixed to 0 or
         u_hi(k) <= 0."""
         big_m = [u if u > 0.0 else 0.0 for u in t.u_hi]
-        self._Gflat[self._entries.eb_hold] = big_m
-        o_de = int(self.ide[0])
+        o_de = self._o_de
+        hu = []
         for k, (r, mk) in enumerate(zip(self._rows["eb_hold"], big_m, strict=True)):
             implied = t.presolve and (t.ub[o_de + k] == 0.0 or mk == 0.0)
-            t.hu[r] = _INF if implied else mk - t.lt[r]
+            hu.append(_INF if implied else mk - t.lt[r])
+        t.hu["eb_hold"] = hu
+        t.g["eb_hold"] = big_m
 
     # ------------------------------------------------------------------------------------------
     # views of the solution and the export

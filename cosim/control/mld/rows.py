@@ -26,10 +26,11 @@ block           steps   row
 With ``gap_constraint = "chance"`` the gap rows (and the terminal row) carry no events: their
 bound is raised per tick by the chance set's worst position deficit instead.
 
-The per-tick parts (big-M coefficients, row bounds, the u/e columns scaled by the forecast
-std) are written by :meth:`cosim.control.mld.FollowerMLD.update`; :func:`node_problem`
-preallocates the internal problem with its static parts (slack and mode columns, the chance
-row, the epigraphs of the event costs, the slacks' and the events' costs).
+The per-tick parts (big-M coefficients, row bounds, the e columns scaled by the forecast std,
+the terminal row's u coefficients) are written by
+:meth:`cosim.control.mld.FollowerMLD.update`; :func:`node_problem` preallocates the internal
+problem with its static parts (the u, slack and mode columns, the chance row, the epigraphs of
+the event costs, the slacks' and the events' costs).
 """
 
 from __future__ import annotations
@@ -213,7 +214,9 @@ def node_problem(lay: Layout, rows: ConstraintRows, prm: MLDParams, grid: np.nda
     ubv = np.zeros(n_int)
     cv = np.zeros(n_int)
     umin, umax = prm.input_min_mps2, prm.input_max_mps2
-    # static parts of G: u/e columns are written per tick; s and delta columns here
+    # static parts of G: the u columns (but the terminal row's), the s and delta columns; the
+    # e columns (scaled by the events' std) and the big-M coefficients are written per tick
+    Gm[:m_core, lay.iu] = rows.L[:, :lay.N]
     Gm[:m_core, lay.i_s] = rows.s_coef
     Gm[:m_core, lay.i_sv] = rows.sv_coef
     eb = rows.slices["eb"]
