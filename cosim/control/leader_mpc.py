@@ -79,7 +79,13 @@ class LeaderMPC:
         P = np.zeros((nz, nz))
         P[:n, :n] = 2.0 * (params.speed_weight * tv.T @ tv + params.accel_weight * ta.T @ ta)
         P[n:, n:] = 2.0 * params.slack_weight * np.eye(n)
-        self._tv, self._ta = tv, ta
+        # the tick's vectors are affine in (v(0), a(0)) (x(0) = 0: positions are not in the
+        # problem) and in the reference speeds v*: c's u part = C (v, a) - C_ref v*, and the
+        # rows' bounds = the static ones minus the rows' free response (u = 0) F (v, a)
+        sv, sa = self._s[:, 1, 1:], self._s[:, 2, 1:]
+        self._c_va = 2.0 * (params.speed_weight * tv.T @ sv + params.accel_weight * ta.T @ sa)
+        self._c_ref = 2.0 * params.speed_weight * tv.T
+        self._rows_free = np.vstack([sa, sv, sv, np.zeros((n, 2))])
         d = np.eye(n) - np.eye(n, k=-1)
         eye = np.eye(n)
         z = np.zeros((n, n))
@@ -87,6 +93,12 @@ class LeaderMPC:
         self._G = np.vstack([np.hstack([ta, z]), np.hstack([tv, eye]), np.hstack([tv, -eye]),
                              np.hstack([d, z])])
         self._P = P
+        # the rows' bounds with z0 = 0 and u(-1) = 0
+        self._h_l = np.concatenate([np.full(n, params.accel_min_mps2), np.zeros(n),
+                                    np.full(n, -np.inf), np.full(n, ts * params.input_min_mps2)])
+        self._h_u = np.concatenate([np.full(n, params.accel_max_mps2), np.full(n, np.inf),
+                                    np.full(n, params.speed_max_mps),
+                                    np.full(n, ts * params.input_max_mps2)])
         self._lb = np.concatenate([np.full(n, params.input_min_mps2), np.zeros(n)])
         self._ub = np.concatenate([np.full(n, params.input_max_mps2), np.full(n, np.inf)])
         self._times = np.arange(1, n + 1) * ts
@@ -100,20 +112,16 @@ class LeaderMPC:
 
     def _vectors(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tick's linear cost ``c`` and row bounds ``h_l, h_u`` (rows as in __init__)."""
-        p, n = self.p, self.p.horizon_steps
-        z0 = np.array([0.0, obs.v_mps, obs.a_mps2])
-        v_free = self._s[:, 1, :] @ z0
-        a_free = self._s[:, 2, :] @ z0
+        n = self.p.horizon_steps
+        va = np.array([obs.v_mps, obs.a_mps2])
         vref = self.reference.speed_mps(obs.t_s + self._times)
         c = np.zeros(2 * n)
-        c[:n] = 2.0 * (p.speed_weight * self._tv.T @ (v_free - vref)
-                       + p.accel_weight * self._ta.T @ a_free)
-        e0 = np.zeros(n)  # u(-1) in the first comfort row
-        e0[0] = obs.u_prev_mps2
-        h_l = np.concatenate([p.accel_min_mps2 - a_free, -v_free, np.full(n, -np.inf),
-                              p.step_s * p.input_min_mps2 + e0])
-        h_u = np.concatenate([p.accel_max_mps2 - a_free, np.full(n, np.inf),
-                              p.speed_max_mps - v_free, p.step_s * p.input_max_mps2 + e0])
+        c[:n] = self._c_va @ va - self._c_ref @ vref
+        free = self._rows_free @ va
+        h_l = self._h_l - free
+        h_u = self._h_u - free
+        h_l[3 * n] += obs.u_prev_mps2  # u(-1) in the first comfort row
+        h_u[3 * n] += obs.u_prev_mps2
         return c, h_l, h_u
 
     def tick(self, obs: Observation) -> Command:
