@@ -97,15 +97,17 @@ class PloegController:
         else:
             b = obs.beliefs[pred]
             h = p.headway_s
-            d = b.x_m[0] - obs.x_m - n_ahead * p.length_m
+            # a handful of scalars: Python floats
+            d = float(b.x_m[0]) - obs.x_m - n_ahead * p.length_m
             e = d - n_ahead * (p.standstill_m + h * obs.v_mps)
-            e_dot = (b.v_mps[0] - obs.v_mps) - n_ahead * h * obs.a_mps2
-            u_p = b.u_mps2
+            e_dot = (float(b.v_mps[0]) - obs.v_mps) - n_ahead * h * obs.a_mps2
+            u_p = float(b.u_mps2)
             if not math.isfinite(u_p) or (self.belief_mode == "predict"
                                           and b.source in _FORECASTS):
                 # the input the belief predicts now: the driveline's a(1) = a(0) + t_s f
                 # (u - a(0)) solved for u
-                a0, a1 = b.a_mps2[0], b.a_mps2[1] if len(b.a_mps2) > 1 else b.a_mps2[0]
+                a0 = float(b.a_mps2[0])
+                a1 = float(b.a_mps2[1]) if len(b.a_mps2) > 1 else a0
                 u_p = a0 + (a1 - a0) / (p.step_s * p.driveline_bandwidth_per_s)
             u = obs.u_prev_mps2 + (p.step_s / h) * (-obs.u_prev_mps2 + p.kp * e
                                                      + p.kd * e_dot + u_p)
