@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from itertools import chain
 
 import numpy as np
 
@@ -228,11 +227,6 @@ def _box_range(coef: list[float], lo: list[float], hi: list[float],
             low += c * hi_k
             high += c * lo_k
     return low, high
-
-
-def _joined(values: dict[str, list[float]], names: tuple[str, ...]) -> list[float]:
-    """The lists ``values[name]`` for the ``names`` in order, end to end."""
-    return list(chain.from_iterable(values[name] for name in names))
 
 
 def _as_slice(index: np.ndarray) -> slice:
@@ -495,9 +489,9 @@ class FollowerMLD:
         if self._hold:
             self._eb_hold_rows(t)
         E = self._entries
-        qp.hl[E.hl] = _joined(t.hl, E.hl_blocks)
-        qp.hu[E.hu] = _joined(t.hu, E.hu_blocks)
-        self._Gflat[E.g] = _joined(t.g, E.g_writers)
+        qp.hl[E.hl] = [h for kind in E.hl_blocks for h in t.hl[kind]]
+        qp.hu[E.hu] = [h for kind in E.hu_blocks for h in t.hu[kind]]
+        self._Gflat[E.g] = [c for w in E.g_writers for c in t.g[w]]
         qp.lb[:] = t.lb
         qp.ub[:] = t.ub
         self._tick = TickData(v0_mps=float(v_mps), a0_mps2=float(a_mps2),
