@@ -103,6 +103,8 @@ class RowSplit:
         Indices of the free and the fixed variables.
     xf : ndarray
         Values of the fixed variables.
+    x_fixed : ndarray
+        The point with the fixed variables at their values and the free ones at 0.
     off : ndarray
         Every inequality row's activity of the fixed variables.
     nnz : ndarray of int8
@@ -118,6 +120,7 @@ class RowSplit:
     free: np.ndarray
     fix: np.ndarray
     xf: np.ndarray
+    x_fixed: np.ndarray
     off: np.ndarray
     nnz: np.ndarray
     eoff: np.ndarray | None
@@ -134,7 +137,7 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
     lb, ub : ndarray
         The normalised bounds (:func:`root_box`).
     tol : float
-        Feasibility tolerance of a constant row (scaled by ``1 + |row bound|``).
+        Feasibility tolerance (>= 0) of a constant row (scaled by ``1 + |row bound|``).
 
     Returns
     -------
@@ -142,21 +145,24 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
         None when a constant row is violated (infeasible).
     """
     fixed = lb == ub
-    notfixed = ~fixed
-    free = notfixed.nonzero()[0]
+    free = (~fixed).nonzero()[0]
     fix = fixed.nonzero()[0]
     xf = lb[fix]
+    x_fixed = np.where(fixed, lb, 0.0)  # the fixed variables' values, 0 at the free ones
     # rows: constant (checked, dropped), single-variable (bounds) or kept
     G = p.G
-    off = G[:, fix] @ xf
+    off = G @ x_fixed
     hl, hu = p.hl, p.hu
     active = np.isfinite(hl) | np.isfinite(hu)
     # nonzeros per row among the free columns; rows without a finite bound: dropped (0)
-    nnz = np.where(active, np.count_nonzero(G[:, free], axis=1), 0)
+    nnz = (G[:, free] != 0.0).sum(axis=1) * active
     const_rows = active & (nnz == 0)
-    if const_rows.any():
-        o = off[const_rows]
-        hu_c, hl_c = hu[const_rows], hl[const_rows]
+    # a row within [hl, hu] is within the widened bounds: the widened test only for a constant
+    # row outside its bounds
+    outside = const_rows & ((off > hu) | (off < hl))
+    if outside.any():
+        o = off[outside]
+        hu_c, hl_c = hu[outside], hl[outside]
         with np.errstate(invalid="ignore"):
             bad = ((o > hu_c + tol * (1 + np.abs(hu_c)))
                    | (o < hl_c - tol * (1 + np.abs(hl_c))))
@@ -166,14 +172,14 @@ def split_rows(p: NodeProblem, lb: np.ndarray, ub: np.ndarray, tol: float) -> Ro
     ecls = b""
     eoff = None
     if p.A is not None and p.A.shape[0]:
-        eoff = p.A[:, fix] @ xf
-        ennz = np.count_nonzero(p.A[:, free], axis=1)
+        eoff = p.A @ x_fixed
+        ennz = (p.A[:, free] != 0.0).sum(axis=1)
         ec = ennz == 0
         if np.any(np.abs(eoff[ec] - p.b[ec]) > tol * (1 + np.abs(p.b[ec]))):
             return None
         ecls = ec.tobytes()
     key = fixed.tobytes() + cls.tobytes() + ecls
-    return RowSplit(key, fixed, free, fix, xf, off, cls, eoff, ecls)
+    return RowSplit(key, fixed, free, fix, xf, x_fixed, off, cls, eoff, ecls)
 
 
 class Reduction:
@@ -195,10 +201,9 @@ class Reduction:
         The reduced problem (preallocated; :meth:`fill` writes it).
     """
 
-    __slots__ = ("free", "fix", "rows", "brows", "bvar", "erows", "prob", "p_idx", "pf_idx",
-                 "g_idx", "bcoef_idx", "rint", "rev_e", "border", "buniq", "bstart", "p_out",
-                 "g_out", "bint_tol", "bint_any", "brows_s", "bcoef_s", "bint_tol_s", "pf_flat",
-                 "pf_mat")
+    __slots__ = ("free", "fix", "rows", "brows", "bvar", "erows", "prob", "p_idx", "g_idx",
+                 "bcoef_idx", "round_int", "snap_e", "border", "buniq", "bstart", "p_out",
+                 "g_out", "bint_tol", "bint_any", "brows_s", "bcoef_s", "bint_tol_s")
 
     def __init__(self, full: NodeProblem, split: RowSplit, feas_tol: float):
         free, fix, nnz, ecls = split.free, split.fix, split.nnz, split.ecls
@@ -214,7 +219,6 @@ class Reduction:
         nf = free.size
         # flat (Fortran-order) indices into the full P and G
         self.p_idx = (free[None, :] * n + free[:, None]).ravel(order="F")
-        self.pf_idx = (fix[None, :] * n + free[:, None]).ravel(order="F")
         self.g_idx = (free[None, :] * m + rows[:, None]).ravel(order="F")
         self.bcoef_idx = free[bvar] * m + brows
         # integer bound rows keep their row-space feasibility tolerance when they become bounds:
@@ -232,14 +236,10 @@ class Reduction:
         self.brows_s = brows[self.border]
         self.bcoef_s = self.bcoef_idx[self.border]
         self.bint_tol_s = self.bint_tol[self.border]
-        # the fixed columns of P (free rows), a Fortran-order matrix over a flat buffer
-        self.pf_flat = np.empty(nf * fix.size)
-        self.pf_mat = self.pf_flat.reshape(nf, fix.size, order="F")
         pos = -np.ones(n, dtype=np.int64)
         pos[free] = np.arange(nf)
         integer = pos[np.asarray(full.integer, dtype=np.int64)]
         integer = integer[integer >= 0]
-        self.rint = integer
         events = None
         ev = full.events
         if ev is not None:
@@ -250,7 +250,11 @@ class Reduction:
                 phi = ev.phi()[keep]
                 events = EventBlock(e_index=e_red[keep], t_index=t_red[keep],
                                     grid=np.asarray(ev.grid, dtype=float), neg_log_p=phi)
-        self.rev_e = events.e_index if events is not None else None
+        # the integers and event deviations whose bounds the bound rows tighten: rounded inward
+        # / snapped inward onto the grid after (the other bounds are integral / on the grid)
+        self.round_int = np.intersect1d(integer, self.buniq)
+        self.snap_e = (np.intersect1d(events.e_index, self.buniq) if events is not None
+                       else np.empty(0, dtype=np.int64))
         A = b = None
         if erows.size:
             A = np.zeros((erows.size, nf), order="F")
@@ -280,7 +284,7 @@ class Reduction:
         grid : ndarray or None
             The event grid (bounds of event deviations are snapped onto it).
         tol : float
-            Feasibility tolerance of the bounds from single-variable rows.
+            Feasibility tolerance (>= 0) of the bounds from single-variable rows.
 
         Returns
         -------
@@ -288,21 +292,20 @@ class Reduction:
             The reduced problem's root bounds (fresh arrays, also written into ``prob``), or
             None when the single-variable rows leave an empty box (infeasible).
         """
-        free, fix, xf, off, eoff = split.free, split.fix, split.xf, split.off, split.eoff
+        free, off, eoff = split.free, split.off, split.eoff
         rp = self.prob
         rows, brows = self.rows, self.brows
         # fill the reduced problem (flat Fortran-order copies)
-        Pf = p.P.ravel(order="F")
-        Pf.take(self.p_idx, out=self.p_out)
-        p.c.take(free, out=rp.c)
-        if fix.size:
-            Pf.take(self.pf_idx, out=self.pf_flat)
-            rp.c += self.pf_mat.dot(xf)
+        p.P.ravel(order="F").take(self.p_idx, out=self.p_out)
+        # the free variables' linear term: c plus P's fixed columns times their values
+        (p.c + p.P @ split.x_fixed).take(free, out=rp.c)
         Gf = p.G.ravel(order="F")
         Gf.take(self.g_idx, out=self.g_out)
-        offr = off[rows]
-        np.subtract(p.hl[rows], offr, out=rp.hl)
-        np.subtract(p.hu[rows], offr, out=rp.hu)
+        # the row bounds less the fixed variables' activity
+        hl_free = p.hl - off
+        hu_free = p.hu - off
+        hl_free.take(rows, out=rp.hl)
+        hu_free.take(rows, out=rp.hu)
         if self.erows.size:
             rp.A[:, :] = p.A[np.ix_(self.erows, free)]
             rp.b[:] = p.b[self.erows] - eoff[self.erows]
@@ -312,31 +315,30 @@ class Reduction:
             # in the grouped order of the bound rows (border)
             bs = self.brows_s
             coef = Gf[self.bcoef_s]
-            offb = off[bs]
-            hl_b, hu_b = p.hl[bs], p.hu[bs]
+            lo_num, hi_num = hl_free[bs], hu_free[bs]
             with np.errstate(invalid="ignore"):
                 if self.bint_any:
                     bt = self.bint_tol_s
-                    hl_b = hl_b - bt * (1.0 + np.abs(hl_b))
-                    hu_b = hu_b + bt * (1.0 + np.abs(hu_b))
-                lo = (hl_b - offb) / coef
-                hi = (hu_b - offb) / coef
+                    lo_num = lo_num - bt * (1.0 + np.abs(p.hl[bs]))
+                    hi_num = hi_num + bt * (1.0 + np.abs(p.hu[bs]))
+                lo = lo_num / coef
+                hi = hi_num / coef
             neg = coef < 0.0
             lo2 = np.where(neg, hi, lo)
             hi2 = np.where(neg, lo, hi)
-            lo2[np.isnan(lo2)] = -_INF
-            hi2[np.isnan(hi2)] = _INF
+            # the tightest bound per variable; a NaN one (an infinite row bound times a zero
+            # tolerance) is no bound: fmax / fmin ignore NaN
             u = self.buniq
-            rlb[u] = np.maximum(rlb[u], np.maximum.reduceat(lo2, self.bstart))
-            rub[u] = np.minimum(rub[u], np.minimum.reduceat(hi2, self.bstart))
-            rint = self.rint
-            if rint.size:
-                rlb[rint] = np.ceil(rlb[rint] - 1e-9)
-                rub[rint] = np.floor(rub[rint] + 1e-9)
-            if self.rev_e is not None:
-                if not snap_to_grid(grid, rlb, rub, self.rev_e):
-                    return None
-            if (rlb > rub + tol * (1 + np.abs(rub))).any():
+            rlb[u] = np.fmax(rlb[u], np.fmax.reduceat(lo2, self.bstart))
+            rub[u] = np.fmin(rub[u], np.fmin.reduceat(hi2, self.bstart))
+            ri = self.round_int
+            if ri.size:
+                rlb[ri] = np.ceil(rlb[ri] - 1e-9)
+                rub[ri] = np.floor(rub[ri] + 1e-9)
+            if not snap_to_grid(grid, rlb, rub, self.snap_e):
+                return None
+            # rlb <= rub implies rlb <= the widened rub: the widened test only when it fails
+            if (rlb > rub).any() and (rlb > rub + tol * (1 + np.abs(rub))).any():
                 return None
             np.minimum(rlb, rub, out=rlb)
         rp.lb[:] = rlb
