@@ -99,6 +99,12 @@ CASES: dict[str, Case] = {
                                    "the first reading's preset"),
     "linear_reading_per05_r1": Case("linear_reading", {"channel.per": 0.5},
                                     "the linear reading's preset"),
+    "before_estimation_per05_r5": Case("before_estimation", {"channel.per": 0.5,
+                                                             "topology.r": 5},
+                                       "the perfect sensor taken as the truth (the preset)"),
+    "defaults_noise05_per05_r1": Case(None, {"channel.per": 0.5,
+                                             "sensor.gap_noise_std_m": 0.5},
+                                      "a noisy radar: the filter at work"),
 }
 """The golden cases (30 s, trial 3): the current defaults, each preset, the linear baseline."""
 
