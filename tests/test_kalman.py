@@ -204,17 +204,7 @@ def test_update_with_an_exact_measurement_takes_it():
 
 # -- the packets' forecasts and the shared packet-only estimates -----------------------------
 
-def _packet(t_gen_us=0, v=20.0, a=-2.0, x=100.0, n=7, gp=True, seq=0):
-    from cosim.network.beacon import Beacon
-
-    plan_v = v + a * 0.1 * np.arange(n + 1)
-    plan_x = x + 0.1 * np.concatenate(([0.0], np.cumsum(plan_v[:-1])))
-    samples = v - a * 0.1 * np.arange(4, -1, -1)
-    return Beacon(sender=3, seq=seq, t_gen_us=t_gen_us, x_m=x, v_mps=v, a_mps2=a, u_mps2=a,
-                  speed_samples_mps=samples, sample_period_s=0.1,
-                  gp_gamma_s=2.0 if gp else np.nan, gp_noise_mps=0.01 if gp else np.nan,
-                  gp_signal_mps=1.0, gp_mean="centred", plan_t_us=t_gen_us, plan_x_m=plan_x,
-                  plan_v_mps=plan_v, plan_a_mps2=np.full(n + 1, a), plan_step_s=0.1)
+from tests.test_predict import _packet  # noqa: E402  (the predictor tests' packet)
 
 
 def test_a_packet_forecast_follows_its_plan_then_its_gp():
