@@ -136,7 +136,7 @@ def test_filter_equals_the_batch_least_squares_solution():
     est = tr.estimate(int(times_us[-1]))
     prior_mean = np.array([zz[0][0], zz[0][1], 0.0])
     mean, cov = _batch_last_state(times_us / 1e6, zz, hs, rs, Q_JERK, prior_mean,
-                                  np.diag([1e6, 1e4, 1e2]))
+                                  np.diag([1e6, 1e4, 9.0]))
     np.testing.assert_allclose(est.mean, mean, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(est.cov, cov, rtol=1e-7, atol=1e-12)
 

@@ -70,7 +70,7 @@ class Fusion:
         self.max_age_us = int(round(max_packet_age_s * 1_000_000))
         self.track: Track | None = (shared.new_track(history_s) if reading_cov is not None
                                     else None)
-        self._fused_seq = -1
+        self._fused: tuple[int, int] | None = None  # (seq, t_gen) of the newest packet fused
         self._last_reading_us = -1
 
     def observe_reading(self, t_us: int, x_m: float, v_mps: float) -> None:
@@ -82,8 +82,9 @@ class Fusion:
         self.track.add_reading(int(t_us), (x_m, v_mps), self.reading_cov)
 
     def _observe_packet(self, pkt) -> None:
-        if pkt.seq != self._fused_seq:
-            self._fused_seq = pkt.seq
+        key = (pkt.seq, pkt.t_gen_us)
+        if key != self._fused:
+            self._fused = key
             self.track.add_packet(pkt.t_gen_us, (pkt.x_m, pkt.v_mps, pkt.a_mps2),
                                   self.shared.packet_cov, self.shared.forecast(pkt))
 

@@ -300,10 +300,11 @@ class Track:
 
 def _vague(e: _Entry) -> Gaussian:
     """The prior of a track's first measurement: what it measures at its value, with a
-    variance far larger than the measurement's (a diffuse prior), the rest at zero mean."""
+    variance far larger than the measurement's (a diffuse prior), the rest at zero mean (an
+    acceleration of 0 +- 3 m/s^2: a vehicle's range)."""
     mean = np.zeros(3)
     mean[: len(e.z)] = e.z
-    return Gaussian.of(mean, np.diag([1e6, 1e4, 1e2]))
+    return Gaussian.of(mean, np.diag([1e6, 1e4, 9.0]))
 
 
 def nees(g: Gaussian, truth) -> float:
