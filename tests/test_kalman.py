@@ -322,3 +322,14 @@ def test_a_packet_too_old_is_no_ghost_but_the_predecessor_stays():
     # the predecessor's estimate after 3 s on its last packet alone: metres of uncertainty
     assert beliefs[3].x_m[0] - out[3].x_m[0] > 1.0
     assert out[3].v_std_mps[0] > 0.5
+
+
+def test_the_initial_packet_is_fused():
+    """The steady-state packet every receiver holds at t = 0 has seq -1: it is fused like any
+    other (a follower must not start from one noisy reading with an unknown acceleration)."""
+    fusion, pred = _fusion(reading_std=(0.1, 0.12))
+    pkt = _cruise_packet(3, -100_000, 102.0, 27.0, seq=-1)
+    out = fusion.beliefs({3: pred.belief(pkt, 0)}, {3: pkt}, 0)
+    assert fusion.track.started
+    assert out[3].v_mps[0] == pytest.approx(27.0, abs=1e-3)
+    assert fusion.track.estimate(0).std[0] < 0.02
