@@ -339,9 +339,14 @@ class EstimationConfig(_Section):
                        "confidence bound of positions; raw = the readings taken as the truth "
                        "and every packet believed whatever its age (before 2026-12-25)",
                        choices=("kalman", "raw"))
-    jerk_psd_m2ps5: float = param(1.0, "power spectral density of the unknown jerk (the "
-                                  "filter's process noise beside the forecast's own)",
+    jerk_psd_m2ps5: float = param(1.0, "power spectral density of the unknown jerk while "
+                                  "a packet's shared plan covers the interval (the filter's "
+                                  "process noise beside the forecast's own)",
                                   unit="m^2/s^5", gt=0.0, le=1e4)
+    jerk_psd_unknown_m2ps5: float = param(20.0, "the same beyond the newest packet's plan or "
+                                          "without any packet (a vehicle whose manoeuvres are "
+                                          "not known: its acceleration's std grows by 3 m/s^2 "
+                                          "in 0.45 s)", unit="m^2/s^5", gt=0.0, le=1e4)
     packet_position_std_m: float = param(0.01, "noise of a packet's position (the sender "
                                          "knows its state exactly; this keeps the update "
                                          "well posed)", unit="m", gt=0.0, le=10.0)

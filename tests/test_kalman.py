@@ -333,3 +333,14 @@ def test_the_initial_packet_is_fused():
     assert fusion.track.started
     assert out[3].v_mps[0] == pytest.approx(27.0, abs=1e-3)
     assert fusion.track.estimate(0).std[0] < 0.02
+
+
+def test_without_a_forecast_the_larger_jerk_noise_applies():
+    """Beyond a packet's plan (or with no packet) the vehicle's manoeuvres are unknown: the
+    track's covariance grows with the unknown-jerk density."""
+    known = Track(Q_JERK, jerk_psd_unknown=20.0)
+    known.add_reading(0, [0.0, 20.0], R_READ)
+    p_unknown = known.estimate(1_000_000).cov
+    same = Track(Q_JERK)
+    same.add_reading(0, [0.0, 20.0], R_READ)
+    assert p_unknown[0, 0] > same.estimate(1_000_000).cov[0, 0] + 0.5

@@ -169,7 +169,8 @@ def make_fusions(scenario, predictor, belief_modes) -> list[Fusion | None]:
                                               est.packet_accel_std_mps2),
                              (min(pl.accel_min_mps2, pl.input_min_mps2),
                               max(pl.accel_max_mps2, pl.input_max_mps2)),
-                             packet_forecast_factory(predictor))
+                             packet_forecast_factory(predictor),
+                             jerk_psd_unknown=est.jerk_psd_unknown_m2ps5)
     sensor = scenario.sensor.model_params
     if hasattr(sensor, "gap_noise_std_m"):
         floor = 1e-3  # an exact reading still leaves the update well posed

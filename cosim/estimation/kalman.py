@@ -163,6 +163,11 @@ class Forecast:
         """The forecast's speed variance at ``t_us`` (only its increases are used)."""
         return 0.0
 
+    def covers(self, t_us: int) -> bool:
+        """Whether the forecast knows what the vehicle does up to ``t_us`` (a shared plan
+        does, over its steps); beyond, the track's larger unknown-jerk noise applies."""
+        return False
+
 
 @dataclass(frozen=True, slots=True)
 class _Entry:
@@ -180,9 +185,12 @@ class Track:
     Parameters
     ----------
     jerk_psd : float
-        Power spectral density of the unknown jerk (m^2/s^5).
+        Power spectral density of the unknown jerk (m^2/s^5) while a forecast covers the
+        interval (:meth:`Forecast.covers`).
     accel_bounds : (float, float)
         The tracked vehicle's acceleration limits (m/s^2).
+    jerk_psd_unknown : float, optional
+        The same without a forecast covering the interval (default: ``jerk_psd``).
     history_s : float
         How far back a late measurement is fused at its own time; an older one is fused
         only if it is a packet newer than every packet fused so far (it then restarts the
@@ -195,8 +203,9 @@ class Track:
     """
 
     def __init__(self, jerk_psd: float, accel_bounds: tuple[float, float] = (-math.inf, math.inf),
-                 history_s: float = 2.0):
+                 history_s: float = 2.0, jerk_psd_unknown: float | None = None):
         self.jerk_psd = float(jerk_psd)
+        self.jerk_psd_unknown = float(jerk_psd if jerk_psd_unknown is None else jerk_psd_unknown)
         self.accel_bounds = (float(accel_bounds[0]), float(accel_bounds[1]))
         self.history_us = int(round(history_s * US_PER_S))
         self._entries: list[_Entry] = []
@@ -285,8 +294,8 @@ class Track:
         dt = (t1_us - t0_us) / US_PER_S
         jerk = (fc.accel(t1_us) - fc.accel(t0_us)) / dt
         dvar = max(fc.speed_var(t1_us) - fc.speed_var(t0_us), 0.0)
-        return predict(g, dt, self.jerk_psd, jerk_in=jerk, speed_var=dvar,
-                       accel_bounds=self.accel_bounds)
+        q = self.jerk_psd if fc.covers(t1_us) else self.jerk_psd_unknown
+        return predict(g, dt, q, jerk_in=jerk, speed_var=dvar, accel_bounds=self.accel_bounds)
 
     def _trim(self) -> None:
         """Keep the entries a late measurement within the history can need: from the last one

@@ -87,6 +87,10 @@ class PacketForecast(Forecast):
         a, _ = self._gp_tables()
         return float(np.interp(j, np.arange(len(a)), a))
 
+    def covers(self, t_us: int) -> bool:
+        """Over the shared plan's steps."""
+        return self._index(t_us) <= self._n_plan - 1
+
     def speed_var(self, t_us: int) -> float:
         j = self._index(t_us)
         if j <= self._n_plan - 1:
@@ -110,8 +114,9 @@ class PacketEstimates:
 
     Parameters
     ----------
-    jerk_psd : float
-        The tracks' unknown-jerk power spectral density (m^2/s^5).
+    jerk_psd, jerk_psd_unknown : float
+        The tracks' unknown-jerk power spectral density (m^2/s^5) with and without a forecast
+        covering the interval (:class:`~cosim.estimation.kalman.Track`).
     packet_cov : ndarray, shape (3, 3)
         A packet's state noise covariance.
     accel_bounds : (float, float)
@@ -121,8 +126,10 @@ class PacketEstimates:
     """
 
     def __init__(self, jerk_psd: float, packet_cov: np.ndarray,
-                 accel_bounds: tuple[float, float], forecast):
+                 accel_bounds: tuple[float, float], forecast,
+                 jerk_psd_unknown: float | None = None):
         self.jerk_psd = float(jerk_psd)
+        self.jerk_psd_unknown = float(jerk_psd if jerk_psd_unknown is None else jerk_psd_unknown)
         self.packet_cov = np.asarray(packet_cov, dtype=float)
         self.accel_bounds = accel_bounds
         self.forecast = forecast
@@ -143,7 +150,8 @@ class PacketEstimates:
             if dt > 0.0:
                 jerk = (fc.accel(now_us) - fc.accel(pkt.t_gen_us)) / dt
                 dvar = max(fc.speed_var(now_us) - fc.speed_var(pkt.t_gen_us), 0.0)
-                g0 = predict(g0, dt, self.jerk_psd, jerk_in=jerk, speed_var=dvar,
+                q = self.jerk_psd if fc.covers(now_us) else self.jerk_psd_unknown
+                g0 = predict(g0, dt, q, jerk_in=jerk, speed_var=dvar,
                              accel_bounds=self.accel_bounds)
             g = g0
             self._cache[key] = g
@@ -151,4 +159,4 @@ class PacketEstimates:
 
     def new_track(self, history_s: float) -> Track:
         """An empty track with these settings (for a vehicle the follower also measures)."""
-        return Track(self.jerk_psd, self.accel_bounds, history_s)
+        return Track(self.jerk_psd, self.accel_bounds, history_s, self.jerk_psd_unknown)
