@@ -344,3 +344,15 @@ def test_without_a_forecast_the_larger_jerk_noise_applies():
     same = Track(Q_JERK)
     same.add_reading(0, [0.0, 20.0], R_READ)
     assert p_unknown[0, 0] > same.estimate(1_000_000).cov[0, 0] + 0.5
+
+
+def test_a_vehicle_unseen_for_long_is_bounded_by_braking_from_its_last_estimate():
+    """Without readings or packets the covariance grows without bound; the belief's position
+    stays at or ahead of where braking at the limit from the last estimate's lower bounds
+    would have stopped it (it does not reverse)."""
+    fusion, pred = _fusion(reading_std=(0.1, 0.1))
+    fusion.observe_reading(0, 100.0, 20.0)
+    b = fusion.beliefs({}, {}, 30_000_000)[3]  # 30 s later
+    g = fusion.track.estimate(30_000_000)
+    assert g.mean[0] - 2.33 * g.std[0] < 0.0  # the plain bound would be far behind
+    assert b.x_m[0] >= 100.0 - 1.0 and b.x_m[0] <= 100.0 + 20.0**2 / (2 * 6.0) + 1.0

@@ -72,6 +72,7 @@ class Fusion:
                                     else None)
         self._fused: tuple[int, int] | None = None  # (seq, t_gen) of the newest packet fused
         self._last_reading_us = -1
+        self.brake_mps2 = -float(shared.accel_bounds[0])
 
     def observe_reading(self, t_us: int, x_m: float, v_mps: float) -> None:
         """A range reading of the predecessor taken at ``t_us`` (absolute position and speed of
@@ -88,6 +89,28 @@ class Fusion:
             self.track.add_packet(pkt.t_gen_us, (pkt.x_m, pkt.v_mps, pkt.a_mps2),
                                   self.shared.packet_cov, self.shared.forecast(pkt))
 
+    def _bounded(self, x: float, v: float, g, x_last: float, v_last: float,
+                 age_s: float) -> tuple[float, float]:
+        """The position's lower bound ``x - z sigma_x`` and the speed's std, bounded by what the
+        vehicle can have done since its last measurement (the lower bounds ``x_last``,
+        ``v_last`` of that estimate, ``age_s`` ago): braking at its limit from there, it is at
+        least at the end of that path (it does not reverse), and the speed's std is at most
+        what reaches down to that path's speed in ``z`` deviations. Without the bound, a vehicle unseen
+        for long would have a confidence set of hundreds of metres."""
+        b = self.brake_mps2
+        if v_last <= 0.0:
+            x_floor, v_floor = x_last, 0.0
+        elif age_s >= v_last / b:
+            x_floor, v_floor = x_last + 0.5 * v_last * v_last / b, 0.0
+        else:
+            x_floor = x_last + v_last * age_s - 0.5 * b * age_s * age_s
+            v_floor = v_last - b * age_s
+        sx, sv = math.sqrt(g.cov[0, 0]), math.sqrt(g.cov[1, 1])
+        x_lo = max(x - self.z * sx, min(x_floor, x))
+        if self.z > 0.0:
+            sv = min(sv, max(v - v_floor, 0.0) / self.z)
+        return x_lo, sv
+
     def beliefs(self, beliefs: dict[int, Belief], latest: dict, now_us: int) -> dict[int, Belief]:
         """The controller's beliefs from the predictor's ``beliefs`` (by sender), the newest
         packets ``latest`` (by sender) and the readings observed so far, at ``now_us``."""
@@ -101,8 +124,11 @@ class Fusion:
             if self.track.started:
                 g = self.track.estimate(now_us)
                 x, v = float(g.mean[0]), max(float(g.mean[1]), 0.0)
-                sx, sv = math.sqrt(g.cov[0, 0]), math.sqrt(g.cov[1, 1])
-                x_lo = x - self.z * sx
+                t_last, g_last = self.track.last()
+                sd_last = g_last.std
+                x_lo, sv = self._bounded(x, v, g, float(g_last.mean[0]) - self.z * sd_last[0],
+                                         max(float(g_last.mean[1]) - self.z * sd_last[1], 0.0),
+                                         (now_us - t_last) / 1e6)
                 pred_belief = (self.predictor.sensed(self.pred, x_lo, v, sv) if b is None
                                else reanchor(b, x_lo, v, sv))
             else:
@@ -118,9 +144,10 @@ class Fusion:
             if j != self.pred and now_us - pkt.t_gen_us > self.max_age_us:
                 continue  # too old to believe: no ghost
             g = self.shared.estimate(pkt, now_us)
-            sx, sv = math.sqrt(g.cov[0, 0]), math.sqrt(g.cov[1, 1])
+            x_lo, sv = self._bounded(float(b.x_m[0]), float(b.v_mps[0]), g, pkt.x_m,
+                                     max(pkt.v_mps, 0.0), (now_us - pkt.t_gen_us) / 1e6)
             v_std0 = math.hypot(float(b.v_std_mps[0]), sv)
-            out[j] = reanchor(b, float(b.x_m[0]) - self.z * sx, float(b.v_mps[0]), v_std0)
+            out[j] = reanchor(b, x_lo, float(b.v_mps[0]), v_std0)
         if pred_belief is not None:
             out[self.pred] = pred_belief
         return out

@@ -232,6 +232,12 @@ class Track:
                 return e.forecast
         return Forecast()
 
+    def last(self) -> tuple[int, Gaussian]:
+        """The newest fused measurement's time and the posterior there."""
+        if not self._entries:
+            raise ValueError("the track has no measurement yet")
+        return self._times[-1], self._entries[-1].post
+
     def estimate(self, t_us: int) -> Gaussian:
         """The estimate at ``t_us`` (>= the newest fused measurement's time)."""
         if not self._entries:
