@@ -29,10 +29,10 @@ import numpy as np
 from . import rng
 from .config import ConfigError, Scenario
 from .control import make_controller
+from .estimation.fusion import make_fusions
 from .leader import SpeedProfile, make_profile
 from .network.channel import US_PER_S, Link, make_link
 from .parts import Estimator, GPFits, Recorder, Sender, Vehicle, make_sensor
-from .estimation.fusion import make_fusions
 from .predict import Predictor, fresh_age_s
 from .topology import in_neighbors, load_topology
 from .vehicle import Plant, PlantParams

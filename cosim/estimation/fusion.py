@@ -95,8 +95,8 @@ class Fusion:
         vehicle can have done since its last measurement (the lower bounds ``x_last``,
         ``v_last`` of that estimate, ``age_s`` ago): braking at its limit from there, it is at
         least at the end of that path (it does not reverse), and the speed's std is at most
-        what reaches down to that path's speed in ``z`` deviations. Without the bound, a vehicle unseen
-        for long would have a confidence set of hundreds of metres."""
+        what reaches down to that path's speed in ``z`` deviations. Without the bound, a
+        vehicle unseen for long would have a confidence set of hundreds of metres."""
         b = self.brake_mps2
         if v_last <= 0.0:
             x_floor, v_floor = x_last, 0.0

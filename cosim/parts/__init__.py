@@ -35,8 +35,8 @@ from .sensor import (
     Measurement,
     NoSensorParams,
     OwnStateSensor,
-    RangeSensor,
     PerfectSensorParams,
+    RangeSensor,
     RangeSensorParams,
     Sensor,
 )
