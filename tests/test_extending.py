@@ -181,7 +181,7 @@ def test_a_toy_controller_loss_model_and_metric_are_one_module_and_one_entry_eac
     _insert(after / "parts" / "__init__.py", "from .sender import GPFits, Sender\n",
             "from .fifty import FiftyParams, make_fifty\n")
     _insert(after / "parts" / "__init__.py",
-            '"own state plus a radar on the immediate predecessor: its gap and range rate"),\n',
+            '"and range rate of now at every tick"),\n',
             '    Entry("fifty", FiftyParams, make_fifty, "always 50 m"),\n')
     _add(after / "metrics_toy.py", TOY_METRIC)
     _insert(after / "metrics.py", "from .control.base import SOURCE_CODES\n",

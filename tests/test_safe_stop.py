@@ -184,7 +184,9 @@ def test_the_fig5_collision_is_gone(tmp_path) -> None:
 
     base = [sys.executable, "-m", "cosim", "run", "--set", "channel.per=0.5",
             "--set", "topology.r=9", "--set", "trial=3", "--set", "duration_s=45",
-            "--set", "gp.mean=linear", "--set", "controller.smpc.gap_constraint=chance"]
+            "--set", "gp.mean=linear", "--set", "controller.smpc.gap_constraint=chance",
+            # the sensing of then: the perfect sensor taken as the truth
+            "--set", "sensor.model=perfect", "--set", "estimation.model=raw"]
     legacy = ["--set", "controller.smpc.safe_stop=false",
               "--set", "controller.smpc.eb_predict_margin_m=0"]
     out = {}

@@ -324,7 +324,7 @@ def blind_linear():
     leader brakes at the followers' limit (-4 m/s^2, the scenario these timings were measured
     on; with the default -3.8, SUMO's first contact of vehicle 2 comes 1.2 s after cosim's,
     not analysed yet)."""
-    sc = xs.baseline_scenario({"channel.per": 1.0, "sensor.model": "range",
+    sc = xs.baseline_scenario({"channel.per": 1.0, "sensor.model": "perfect",
                                "collision.action": "ghost", "leader.input_min_mps2": 0.0,
                                "output.safety_metrics": True})
     ghost = cosim.run(sc)

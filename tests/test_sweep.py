@@ -31,6 +31,7 @@ TINY = """\
 name = "tiny"
 trials = 2
 """ + FAST_BASE.format(duration=2.0) + """\
+"sensor.model" = "perfect"
 [axes]
 "channel.per" = [0.0, 0.3]
 "topology.r" = [1, 2]
