@@ -6,8 +6,9 @@ natural comparison of two settings is *paired*: the difference within each trial
 mean and a t confidence interval over the trials. That is much tighter than comparing two
 independent means.
 
-All functions take the long ``metrics.csv`` of ``cosim merge`` (columns ``run_id``, the axis
-columns, ``trial``, ``vehicle``, ``metric``, ``value``).
+All functions but ``eb_detection_delays`` take the long ``metrics.csv`` of ``cosim merge``
+(columns ``run_id``, the axis columns, ``trial``, ``vehicle``, ``metric``, ``value``);
+``eb_detection_delays`` takes its ``timeseries.csv``.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-__all__ = ["metric_table", "summarise", "paired_difference", "t_interval"]
+__all__ = ["metric_table", "summarise", "paired_difference", "t_interval", "eb_detection_delays"]
 
 
 def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float, int]:
@@ -86,3 +87,43 @@ def paired_difference(metrics: pd.DataFrame, axis: str, a, b, metric: str,
     return pd.DataFrame(rows, columns=[*by, "mean_diff", "ci_low", "ci_high", "pairs",
                                        f"mean_{axis}={a}", f"mean_{axis}={b}",
                                        "relative_change"])
+
+
+def eb_detection_delays(timeseries: pd.DataFrame, eb_threshold_m: float, guard_mps: float,
+                        lead_s: float = 2.0, window_s: float = 2.0) -> pd.DataFrame:
+    """How long after the *true* gap crossed the EB threshold each follower entered EB.
+
+    A true crossing is a tick where the true gap error (``gap_error_m``) plus
+    ``eb_threshold_m`` falls to or below 0 after a tick above it, with the follower faster than
+    ``guard_mps``: the instant a controller that knew the true gap would enter EB. Its delay is
+    read from the controller's EB status (``eb``):
+
+    * EB already on at the crossing: the start of that EB episode minus the crossing (<= 0: the
+      estimate's margin anticipated it), when the episode began at most ``lead_s`` earlier;
+      crossings inside an older episode are not onsets and are left out;
+    * EB off: the first EB onset within ``window_s`` after the crossing (> 0), or NaN (a miss:
+      no EB came within the window).
+
+    Returns one row per crossing: ``run_id``, ``vehicle``, ``t_s``, ``delay_s``.
+    """
+    rows = []
+    ts = timeseries[timeseries.vehicle > 0]
+    for (rid, veh), g in ts.groupby(["run_id", "vehicle"], sort=True):
+        g = g.sort_values("t_s")
+        t = g.t_s.to_numpy(dtype=float)
+        true = ((g.gap_error_m.to_numpy(dtype=float) + eb_threshold_m <= 0.0)
+                & (g.v_mps.to_numpy(dtype=float) > guard_mps))
+        eb = g.eb.to_numpy().astype(bool)
+        onsets = np.flatnonzero(true & ~np.r_[False, true[:-1]])
+        starts = np.flatnonzero(eb & ~np.r_[False, eb[:-1]])
+        for i in onsets:
+            if eb[i]:
+                s = starts[starts <= i][-1]
+                if t[i] - t[s] > lead_s + 1e-9:
+                    continue
+                delay = t[s] - t[i]
+            else:
+                later = starts[(starts > i) & (t[starts] <= t[i] + window_s + 1e-9)]
+                delay = t[later[0]] - t[i] if later.size else np.nan
+            rows.append((rid, int(veh), float(t[i]), float(delay)))
+    return pd.DataFrame(rows, columns=["run_id", "vehicle", "t_s", "delay_s"])

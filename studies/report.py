@@ -23,7 +23,15 @@ import numpy as np
 import pandas as pd
 
 from cosim import plot
-from cosim.analysis import paired_difference, summarise, t_interval
+from cosim.analysis import eb_detection_delays, paired_difference, summarise, t_interval
+
+
+def _eb_test() -> tuple[float, float]:
+    """The default scenario's EB threshold d_under [m] and moving guard [m/s]."""
+    from cosim.config import Scenario
+    from cosim.control.smpc import mld_params
+    p = mld_params(Scenario())
+    return p.eb_threshold_m, p.moving_speed_mps
 
 
 def _read(folder: Path, name: str) -> pd.DataFrame | None:
@@ -265,6 +273,8 @@ SECTION_HEADINGS = {
     "paper_fig3_prediction": "## Paper Fig. 3:",
     "safety_ablation": "## Safety ablation",
     "candidates": "## Design decision 9's rule",
+    "estimation_perfect": "## The estimator with a perfect sensor",
+    "detection_delay": "## Detection delay",
 }
 
 
@@ -471,6 +481,66 @@ def main(argv=None) -> int:
     else:
         missing.append("paper_fig7_eb")
 
+    # -- the estimator with a perfect sensor vs the readings taken as the truth --------------
+    mk = _read(root / "paper_fig7_eb_perfect", "metrics.csv")
+    mr = _read(root / "paper_fig7_eb_before_estimation", "metrics.csv")
+    if mk is not None and mr is not None:
+        m = pd.concat([mk.assign(estimation="kalman"), mr.assign(estimation="raw")],
+                      ignore_index=True)
+        lines += ["## The estimator with a perfect sensor (Fig. 7 grid)", "",
+                  f"`paper_fig7_eb_perfect` ({mk.run_id.nunique()} runs: the defaults with "
+                  "`sensor.model = perfect`) against `paper_fig7_eb_before_estimation` "
+                  f"({mr.run_id.nunique()} runs: the same with `estimation.model = raw`), "
+                  "paired on PER, r and trial.", ""]
+        rows = []
+        for metric, digits in (("eb_duration_s", 2), ("min_gap_m", 2), ("collisions", 2)):
+            d = paired_difference(m, "estimation", "raw", "kalman", metric, by=["channel.per"])
+            for _, r in d.iterrows():
+                rows.append({"PER": r["channel.per"], "metric": metric,
+                             "raw": round(r["mean_estimation=raw"], digits),
+                             "kalman": round(r["mean_estimation=kalman"], digits),
+                             "kalman - raw (95% CI)": _diff(r, digits),
+                             "pairs": int(r.pairs)})
+                numbers[f"estimation_perfect.per{r['channel.per']:g}.{metric}.diff"] = float(
+                    r.mean_diff)
+                numbers[f"estimation_perfect.per{r['channel.per']:g}.{metric}.hi"] = float(
+                    r.ci_high)
+        t = pd.DataFrame(rows).sort_values(["metric", "PER"], kind="stable")
+        lines += _table(t) + [""]
+    else:
+        missing.append("estimation_perfect")
+
+    # -- detection delay of true emergencies (Figs. 5-6 runs) ------------------------------
+    rows, (threshold_m, guard_mps) = [], _eb_test()
+    for name in ("paper_fig5_per05", "paper_fig5_per05_before_estimation"):
+        ts = _read(root / name, "timeseries.csv")
+        if ts is None:
+            continue
+        for r, g in ts.groupby("topology.r"):
+            c = eb_detection_delays(g, threshold_m, guard_mps)
+            d = c.delay_s.dropna()
+            rows.append({"study": name, "r": r, "true crossings": len(c), "with EB": len(d),
+                         "missed": int(c.delay_s.isna().sum()),
+                         "median delay [s]": round(float(d.median()), 2) if len(d) else "-",
+                         "max delay [s]": round(float(d.max()), 2) if len(d) else "-",
+                         "late (> 0)": int((d > 1e-9).sum()),
+                         "late by more than a tick": int((d > 0.1 + 1e-9).sum())})
+            key = f"detection_delay.{name}.r{r}"
+            numbers[f"{key}.crossings"] = len(c)
+            numbers[f"{key}.missed"] = int(c.delay_s.isna().sum())
+            if len(d):
+                numbers[f"{key}.median_s"] = float(d.median())
+                numbers[f"{key}.max_s"] = float(d.max())
+    if rows:
+        lines += ["## Detection delay of true emergencies (Figs. 5-6 runs)", "",
+                  f"A true crossing: the true gap error falls to -{threshold_m:g} m (the EB "
+                  "threshold) with the follower moving; the delay is its EB onset minus that "
+                  "instant (<= 0: EB began before, by the estimate's margin; "
+                  "`cosim.analysis.eb_detection_delays`, window 2 s).", ""]
+        lines += _table(pd.DataFrame(rows)) + [""]
+    else:
+        missing.append("detection_delay")
+
     # -- Fig. 3 -----------------------------------------------------------------------------
     f = root / "paper_fig3_prediction"
     pred, runs = _read(f, "predictions.csv"), _read(f, "runs.csv")
@@ -603,7 +673,8 @@ def main(argv=None) -> int:
     summary, numbers_path = docs / "results" / "summary.md", docs / "results" / "numbers.json"
     if args.keep_missing and summary.exists():
         order = ["paper_fig4_ideal", "paper_fig5_per05", "paper_fig7_eb",
-                 "paper_fig3_prediction", "safety_ablation", "candidates", *whatif]
+                 "estimation_perfect", "detection_delay", "paper_fig3_prediction",
+                 "safety_ablation", "candidates", *whatif]
         lines, missing = keep_missing(lines, summary.read_text().split("\n"), missing, order)
         if numbers_path.exists():
             numbers = {**json.loads(numbers_path.read_text()), **numbers}

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from cosim.analysis import paired_difference, summarise, t_interval
+from cosim.analysis import eb_detection_delays, paired_difference, summarise, t_interval
 
 
 def _metrics(rng):
@@ -53,3 +53,38 @@ def test_paired_difference_names_a_missing_axis():
         paired_difference(m, "channel.model", "a", "b", "eb_duration_s")
     with pytest.raises(ValueError, match="no pairs"):
         paired_difference(m, "topology.r", 1, 5, "eb_duration_s")
+
+
+def _series(gap_error_m, eb, v_mps=20.0, run_id="r", vehicle=1):
+    n = len(gap_error_m)
+    return pd.DataFrame({"run_id": run_id, "vehicle": vehicle, "t_s": np.arange(n) * 0.1,
+                         "v_mps": v_mps, "gap_error_m": gap_error_m, "eb": eb})
+
+
+def test_eb_detection_delays_reads_late_early_and_missed_onsets():
+    # truth crosses -0.5 m at ticks 3 and 12; EB comes 2 ticks late the first time and 1 tick
+    # early the second; a third crossing (tick 20) gets no EB at all
+    err = [0.0] * 30
+    for i in (3, 4, 5, 12, 13, 20, 21):
+        err[i] = -0.6
+    eb = [0] * 30
+    for i in (5, 6, 11, 12, 13):
+        eb[i] = 1
+    leader = _series([np.nan] * 30, [0] * 30, vehicle=0)
+    d = eb_detection_delays(pd.concat([leader, _series(err, eb)]), 0.5, 0.8, window_s=0.5)
+    assert d.vehicle.tolist() == [1, 1, 1]
+    np.testing.assert_allclose(d.t_s, [0.3, 1.2, 2.0])
+    np.testing.assert_allclose(d.delay_s.iloc[:2], [0.2, -0.1])
+    assert np.isnan(d.delay_s.iloc[2])
+
+
+def test_eb_detection_delays_skips_slow_vehicles_and_old_episodes():
+    err = [0.0, -0.6, -0.6, 0.0, -0.6, 0.0]
+    slow = eb_detection_delays(_series(err, [0] * 6, v_mps=0.5), 0.5, 0.8)
+    assert slow.empty
+    # EB on since tick 0 (0.4 s before the second crossing): kept with lead_s 0.5, dropped at 0.3
+    eb = [1] * 6
+    assert eb_detection_delays(_series(err, eb), 0.5, 0.8, lead_s=0.5).delay_s.tolist() == \
+        pytest.approx([-0.1, -0.4])
+    assert eb_detection_delays(_series(err, eb), 0.5, 0.8, lead_s=0.3).delay_s.tolist() == \
+        pytest.approx([-0.1])

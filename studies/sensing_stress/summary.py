@@ -1,7 +1,12 @@
 """Summarise the sensing stress study: per controller and factor level, the runs, those with a
 collision, the smallest gap and TTC, EB per run and the time gap held (Markdown tables).
 
-    python studies/sensing_stress/summary.py OUT_DIR [OUT_DIR ...]
+    python studies/sensing_stress/summary.py OUT_DIR [OUT_DIR ...]            # per factor level
+    python studies/sensing_stress/summary.py --cells OUT_DIR [OUT_DIR ...]    # per scenario
+
+"median time gap" is the run's median over all followers and moving ticks (v > 5 m/s);
+"largest follower's time gap" the largest of the followers' own medians (the most degraded
+follower of the worst run), against the nominal 0.6 s.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ def load(out: Path) -> pd.DataFrame:
     f = m[m.vehicle != "all"]
     a["vehicles_collided"] = (f[f.metric == "collisions"].assign(c=lambda d: d.value > 0)
                               .groupby("run_id").c.sum())
+    # the most degraded follower: the largest of the followers' median time gaps
+    a["max_follower_time_gap_s"] = f[f.metric == "median_time_gap_s"].groupby("run_id").value.max()
     cols = [c for c in runs.columns if c in FACTORS + ["controller.name"]]
     return a.join(runs[cols])
 
@@ -35,6 +42,7 @@ def table(d: pd.DataFrame, by: list[str]) -> str:
         "min TTC [s]": g.min_ttc_s.min(),
         "EB per run [s]": g.eb_duration_s.mean(),
         "median time gap [s]": g.median_time_gap_s.median(),
+        "largest follower's time gap [s]": g.max_follower_time_gap_s.max(),
     })
     t = t.round(2).reset_index()
     head = "| " + " | ".join(map(str, t.columns)) + " |"
@@ -44,7 +52,12 @@ def table(d: pd.DataFrame, by: list[str]) -> str:
 
 
 def main() -> None:
-    d = pd.concat([load(Path(p)) for p in sys.argv[1:]])
+    cells = "--cells" in sys.argv[1:]
+    d = pd.concat([load(Path(p)) for p in sys.argv[1:] if p != "--cells"])
+    if cells:                      # one row per scenario (every factor level), trials pooled
+        by = ["controller.name"] + [f for f in FACTORS if f in d and d[f].nunique() > 1]
+        print(table(d, by))
+        return
     print(table(d, ["controller.name"]))
     for f in FACTORS:
         if f in d and d[f].nunique() > 1:
