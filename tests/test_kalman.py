@@ -54,8 +54,36 @@ def test_a_stopped_vehicle_does_not_reverse():
     g = Gaussian.of([0.0, 0.5, -4.0], np.eye(3) * 0.01)
     p = predict(g, 1.0, Q_JERK, accel_bounds=(-6.0, 2.0))
     assert p.mean[1] == 0.0 and p.mean[2] == 0.0
+    # it stays where it stopped: 0.5^2 / (2 * 4) m ahead, not where the clipped path ends
+    assert p.mean[0] == pytest.approx(0.5**2 / 8.0, rel=1e-12)
+    # with a known jerk the stop is the root of v0 + a0 t + j t^2 / 2
+    p = predict(Gaussian.of([0.0, 1.0, -2.0], np.eye(3)), 2.0, Q_JERK, jerk_in=-1.0)
+    ts = -2.0 + np.sqrt(6.0)  # the positive root of 1 - 2 t - t^2 / 2
+    assert p.mean[0] == pytest.approx(ts - ts**2 - ts**3 / 6.0, rel=1e-12)
+    assert p.mean[1] == 0.0
     p = predict(Gaussian.of([0.0, 10.0, -9.0], np.eye(3)), 0.1, Q_JERK, accel_bounds=(-6.0, 2.0))
     assert p.mean[2] == -6.0
+    assert p.mean[1] == pytest.approx(10.0 - 0.6)  # the path starts inside the limits too
+
+
+def test_precise_readings_of_a_stopped_vehicle_stay_consistent():
+    """A near-exact gap (1 mm) and a noisy range rate of a vehicle at standstill: the mean
+    stays at the reading and the innovations stay in their chi-square range (a mean whose
+    speed was clipped while its position went on backwards made this diverge to 1e9 m)."""
+    rng = np.random.default_rng(3)
+    r = np.diag([1e-3**2, 0.12**2])
+    tr = Track(1.0, (-4.0, 2.5), history_s=2.0, jerk_psd_unknown=20.0)
+    tr.add_reading(0, (100.0, 5.0), r)            # still moving: it then brakes to a stop
+    x_stop = 100.0 + 5.0**2 / 8.0
+    for k in range(1, 300):
+        t = k * STEP_US / 1e6
+        x = 100.0 + 5.0 * t - 2.0 * t * t if t < 1.25 else x_stop
+        v = 5.0 - 4.0 * t if t < 1.25 else 0.0
+        tr.add_reading(k * STEP_US, (x, v + 0.12 * rng.standard_normal()), r)
+    g = tr.estimate(299 * STEP_US)
+    assert abs(g.mean[0] - x_stop) < 0.01 and abs(g.mean[1]) < 0.3
+    late = [v for (t_us, _), v in tr.nis.items() if t_us > 3_000_000]
+    assert max(late) < 20.0 and np.mean(late) < 3.0
 
 
 def _readings(n, rng, v0=25.0):

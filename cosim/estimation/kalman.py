@@ -17,10 +17,14 @@ filtered state. The forecast's own uncertainty enters as extra process noise on 
 increase of its speed variance over the interval (the GP's predictive variance; zero for a plan),
 spread as white acceleration noise over the interval.
 
-The mean is projected onto what a vehicle can do after each prediction: speed >= 0 (a vehicle
-does not reverse; at standstill its acceleration is not negative) and ``a_min <= a <= a_max``;
-the covariance is left as it is (it stays an upper bound of the spread: the projection only
-moves the mean towards the feasible set).
+The mean follows a path a vehicle can drive: its acceleration starts and ends inside
+``[a_min, a_max]``, and when its speed reaches 0 it stays where it stopped (no reversing; at
+standstill its acceleration is not negative). Position, speed and acceleration stay
+consistent with each other, which matters with precise readings: a mean whose speed was
+clipped at 0 while its position went on backwards gave every reading of a stopped vehicle an
+innovation that the gain turned into an oscillation of growing size. The covariance is
+propagated linearly (it stays an upper bound of the spread: the projection only moves the mean
+towards the feasible set).
 
 Measurements are linear in the state: a range reading of the vehicle ahead measures ``(x, v)``
 (the gap plus the ego's own position and length, the range rate plus the ego's speed: the ego's
@@ -93,6 +97,44 @@ def _speed_noise(dt_s: float, speed_var: float) -> np.ndarray:
                                  [0.0, 0.0, 0.0]])
 
 
+def _stop_time(v0: float, a0: float, jerk: float, dt_s: float) -> float | None:
+    """The first instant in ``[0, dt_s]`` at which ``v0 + a0 t + jerk t^2 / 2`` reaches 0
+    (``v0 >= 0``), or None when the speed stays positive."""
+    if v0 <= 0.0:
+        return 0.0 if (a0 < 0.0 or (a0 == 0.0 and jerk < 0.0)) else None
+    c2, c1 = 0.5 * jerk, a0
+    if abs(c2) * dt_s < 1e-12 * max(abs(c1), 1e-12):
+        t = -v0 / c1 if c1 < 0.0 else math.inf
+        return t if t <= dt_s else None
+    disc = c1 * c1 - 4.0 * c2 * v0
+    if disc < 0.0:
+        return None
+    r = math.sqrt(disc)
+    roots = sorted(((-c1 - r) / (2.0 * c2), (-c1 + r) / (2.0 * c2)))
+    return next((t for t in roots if 0.0 <= t <= dt_s), None)
+
+
+def _physical_mean(mean: np.ndarray, dt_s: float, jerk: float,
+                   accel_bounds: tuple[float, float]) -> np.ndarray:
+    """The mean ``dt_s`` later along a path a vehicle can drive: the acceleration starts and
+    ends inside its limits, and a vehicle whose speed reaches 0 stays at the point where it
+    stopped (position, speed and acceleration consistent with each other: a mean whose
+    speed was clipped but whose position went on backwards would give a precise range
+    reading of a stopped vehicle an innovation that the filter's gain turns into an
+    oscillation of growing size)."""
+    lo, hi = accel_bounds
+    x0, v0 = float(mean[0]), max(float(mean[1]), 0.0)
+    a0 = min(max(float(mean[2]), lo), hi)
+    t = dt_s
+    a1 = min(max(a0 + jerk * t, lo), hi)
+    ts = _stop_time(v0, a0, jerk, t)
+    if ts is None:
+        return np.array([x0 + v0 * t + 0.5 * a0 * t * t + jerk * t * t * t / 6.0,
+                         v0 + a0 * t + 0.5 * jerk * t * t, a1])
+    x_stop = x0 + v0 * ts + 0.5 * a0 * ts * ts + jerk * ts * ts * ts / 6.0
+    return np.array([x_stop, 0.0, max(a1, 0.0)])
+
+
 def predict(g: Gaussian, dt_s: float, jerk_psd: float, *, jerk_in: float = 0.0,
             speed_var: float = 0.0, accel_bounds: tuple[float, float] = (-math.inf, math.inf)
             ) -> Gaussian:
@@ -116,16 +158,10 @@ def predict(g: Gaussian, dt_s: float, jerk_psd: float, *, jerk_in: float = 0.0,
     if dt_s <= 0.0:
         return g
     f = jerk_transition(dt_s)
-    t = dt_s
-    mean = f @ g.mean + jerk_in * np.array([t * t * t / 6.0, t * t / 2.0, t])
+    mean = _physical_mean(g.mean, dt_s, jerk_in, accel_bounds)
     cov = f @ g.cov @ f.T + jerk_process_noise(dt_s, jerk_psd)
     if speed_var > 0.0:
         cov = cov + _speed_noise(dt_s, speed_var)
-    lo, hi = accel_bounds
-    mean[2] = min(max(mean[2], lo), hi)
-    if mean[1] <= 0.0:  # stopped: a vehicle does not reverse
-        mean[1] = 0.0
-        mean[2] = max(mean[2], 0.0)
     return Gaussian.of(mean, 0.5 * (cov + cov.T))
 
 
