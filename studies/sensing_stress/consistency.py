@@ -25,6 +25,8 @@ CASES = {
     "gap noise 0.5 m, PER 0.5": {"channel.per": 0.5, "sensor.gap_noise_std_m": 0.5},
     "period 1 s, PER 0.5": {"channel.per": 0.5, "sensor.period_s": 1.0},
     "dropout 0.5, PER 1.0": {"channel.per": 1.0, "sensor.dropout_prob": 0.5},
+    "exact gap, range 60 m, PER 1.0": {"channel.per": 1.0, "sensor.gap_noise_std_m": 0.0,
+                                       "sensor.max_range_m": 60.0, "trial": 1},
 }
 
 
