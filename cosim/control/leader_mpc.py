@@ -9,8 +9,14 @@ One QP per tick over the inputs u(0..N-1) of the forward-Euler model (states con
          -s(k) <= v(k) <= v_max + s(k),  s(k) >= 0.
 
 The speed bounds are soft (a heavily penalised slack) so that the QP is feasible whatever the
-state (the comfort bound can make a hard v >= 0 infeasible near standstill). Solved with PIQP,
-set up once; each tick only updates vectors.
+state (the comfort bound can make a hard v >= 0 infeasible near standstill). Only the linear
+cost and the rows' bounds change from tick to tick; the Hessian and the rows are set up once.
+
+Solved with DAQP (dual active set, cold-started at every tick: its solution is the exact
+optimum of an active set, a handful of iterations a tick), one persistent model
+(:class:`_DAQPLeaderQP`). The reference is PIQP (interior point, :class:`_PIQPLeaderQP`, tight
+tolerances): ``qp_solver="piqp"`` solves every tick with it (tests compare the two), and a
+tick that DAQP does not solve is solved again with it.
 """
 
 from __future__ import annotations
@@ -24,7 +30,10 @@ import piqp
 from ..vehicle import euler_condensed, euler_rollout
 from .base import Command, Observation
 
-__all__ = ["LeaderMPCParams", "LeaderMPC", "make_leader", "leader_input_min_mps2"]
+__all__ = ["LeaderMPCParams", "LeaderMPC", "make_leader", "leader_input_min_mps2", "QP_SOLVERS"]
+
+_DAQP_INF = 1e30
+"""DAQP's infinite bound."""
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -62,12 +71,110 @@ class LeaderMPCParams:
     speed_max_mps: float = 35.0
 
 
+class _DAQPLeaderQP:
+    """The leader's QP in one persistent DAQP model: set up on the first solve, then updated
+    with the tick's ``c`` and bounds; cold-started at every tick (the constraint types are given
+    again: without them DAQP starts from the previous tick's active set).
+
+    DAQP's constraints are the variables' bounds ``lb, ub`` followed by the rows ``G``; its
+    infinite bound is 1e30. Primal tolerance 1e-9, no proximal term (``P`` is positive
+    definite: the iterates are the exact equality-constrained optima of their active sets).
+    """
+
+    def __init__(self, P: np.ndarray, G: np.ndarray, lb: np.ndarray, ub: np.ndarray):
+        import daqp
+
+        nv = P.shape[0]
+        self._model = daqp.Model()
+        self._P = np.ascontiguousarray(P)
+        self._G = np.ascontiguousarray(G)
+        m = nv + G.shape[0]
+        self._bu, self._bl = np.empty(m), np.empty(m)
+        np.minimum(ub, _DAQP_INF, out=self._bu[:nv])
+        np.maximum(lb, -_DAQP_INF, out=self._bl[:nv])
+        self._bu_g, self._bl_g = self._bu[nv:], self._bl[nv:]
+        self._c = np.empty(nv)  # the arrays the model is given live as long as it does
+        self._sense = np.zeros(m, dtype=np.int32)
+        self._ready = False
+        self.iterations = 0
+        """DAQP's iterations at the last solve."""
+
+    def solve(self, c: np.ndarray, h_l: np.ndarray, h_u: np.ndarray) -> np.ndarray | None:
+        """The optimum ``x`` of the QP with cost ``c`` and rows' bounds ``h_l, h_u``, or None
+        when DAQP does not report an optimum."""
+        self._c[:] = c
+        np.minimum(h_u, _DAQP_INF, out=self._bu_g)
+        np.maximum(h_l, -_DAQP_INF, out=self._bl_g)
+        if not self._ready:
+            self._model.setup(self._P, self._c, self._G, self._bu, self._bl, self._sense)
+            self._model.settings = {"primal_tol": 1e-9, "eps_prox": 0.0}
+            self._ready = True
+        else:
+            self._model.update(f=self._c, bupper=self._bu, blower=self._bl, sense=self._sense)
+        x, _, flag, info = self._model.solve()
+        self.iterations = int(info["iterations"])
+        return np.asarray(x) if flag >= 1 else None
+
+
+class _PIQPLeaderQP:
+    """The reference: the leader's QP with PIQP's dense interior-point solver (set up on the
+    first solve, then updated with the tick's ``c`` and bounds), residual tolerances 1e-9
+    absolute and 1e-10 relative (PIQP's default duality gap: its optima are ~1e-8 off the
+    exact one at degenerate vertices, up to ~1e-6 when the speed limit's slacks carry the
+    cost)."""
+
+    def __init__(self, P: np.ndarray, G: np.ndarray, lb: np.ndarray, ub: np.ndarray):
+        self._P, self._G = np.asfortranarray(P), np.asfortranarray(G)
+        self._lb, self._ub = lb, ub
+        self._solver = piqp.DenseSolver()
+        st = self._solver.settings
+        st.verbose = False
+        st.eps_abs = 1e-9
+        st.eps_rel = 1e-10
+        self._ready = False
+
+    def solve(self, c: np.ndarray, h_l: np.ndarray, h_u: np.ndarray) -> np.ndarray | None:
+        """As :meth:`_DAQPLeaderQP.solve`."""
+        if not self._ready:
+            self._solver.setup(self._P, c, None, None, self._G, h_l, h_u, self._lb, self._ub)
+            self._ready = True
+        else:
+            self._solver.update(c=c, h_l=h_l, h_u=h_u)
+        if self._solver.solve() != piqp.PIQP_SOLVED:
+            return None
+        return self._solver.result.x
+
+
+QP_SOLVERS = {"daqp": _DAQPLeaderQP, "piqp": _PIQPLeaderQP}
+"""The leader QP's solvers by name (``daqp`` the default, ``piqp`` the reference)."""
+
+
 class LeaderMPC:
-    """The leader's tracking MPC (see the module docstring)."""
+    """The leader's tracking MPC (see the module docstring).
+
+    Parameters
+    ----------
+    params : LeaderMPCParams
+        The MPC's parameters.
+    reference
+        The reference speed profile (``speed_mps(t_s)``).
+    qp_solver : {"daqp", "piqp"}
+        The QP solver (a key of :data:`QP_SOLVERS`): DAQP, with PIQP when DAQP fails; or PIQP
+        alone (the reference).
+
+    Attributes
+    ----------
+    failures : int
+        Ticks whose QP was not solved (they brake at the input's lower bound).
+    fallbacks : int
+        Ticks that DAQP did not solve and PIQP solved again.
+    """
 
     belief_mode = "predict"
 
-    def __init__(self, params: LeaderMPCParams, reference):
+    def __init__(self, params: LeaderMPCParams, reference, *, qp_solver: str = "daqp"):
+        if qp_solver not in QP_SOLVERS:
+            raise ValueError(f"qp_solver {qp_solver!r}: not one of {sorted(QP_SOLVERS)}")
         self.p = params
         self.reference = reference
         n, ts = params.horizon_steps, params.step_s
@@ -102,13 +209,10 @@ class LeaderMPC:
         self._lb = np.concatenate([np.full(n, params.input_min_mps2), np.zeros(n)])
         self._ub = np.concatenate([np.full(n, params.input_max_mps2), np.full(n, np.inf)])
         self._times = np.arange(1, n + 1) * ts
-        self._solver = piqp.DenseSolver()
-        st = self._solver.settings
-        st.verbose = False
-        st.eps_abs = 1e-9
-        st.eps_rel = 1e-10
-        self._ready = False
+        self._qp = QP_SOLVERS[qp_solver](P, self._G, self._lb, self._ub)
+        self._fallback: _PIQPLeaderQP | None = None  # built on DAQP's first failure
         self.failures = 0
+        self.fallbacks = 0
 
     def _vectors(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tick's linear cost ``c`` and row bounds ``h_l, h_u`` (rows as in __init__)."""
@@ -128,22 +232,23 @@ class LeaderMPC:
         p, n = self.p, self.p.horizon_steps
         c, h_l, h_u = self._vectors(obs)
         t0 = time.perf_counter()
-        if not self._ready:
-            self._solver.setup(np.asfortranarray(self._P), c, None, None,
-                               np.asfortranarray(self._G), h_l, h_u, self._lb, self._ub)
-            self._ready = True
-        else:
-            self._solver.update(c=c, h_l=h_l, h_u=h_u)
-        status = self._solver.solve()
-        solved = status == piqp.PIQP_SOLVED
+        x = self._qp.solve(c, h_l, h_u)
+        solves = 1.0
+        if x is None and not isinstance(self._qp, _PIQPLeaderQP):
+            if self._fallback is None:
+                self._fallback = _PIQPLeaderQP(self._P, self._G, self._lb, self._ub)
+            x = self._fallback.solve(c, h_l, h_u)
+            self.fallbacks += 1
+            solves = 2.0
+        solved = x is not None
         if solved:
-            u_seq = np.clip(self._solver.result.x[:n], p.input_min_mps2, p.input_max_mps2)
+            u_seq = np.clip(x[:n], p.input_min_mps2, p.input_max_mps2)
         else:
             self.failures += 1
             u_seq = np.full(n, p.input_min_mps2)
         xs, vs, as_ = euler_rollout(obs.x_m, obs.v_mps, obs.a_mps2, u_seq, p.step_s,
                                     p.driveline_bandwidth_per_s)
-        info = {"solve_time_s": time.perf_counter() - t0, "qp_solves": 1.0, "nodes": 1.0}
+        info = {"solve_time_s": time.perf_counter() - t0, "qp_solves": solves, "nodes": 1.0}
         return Command(float(u_seq[0]), vs, as_, xs, eb=False, solved=solved, info=info)
 
 
