@@ -72,19 +72,21 @@ def _certified(ctl: LeaderMPC, c: np.ndarray, rows: np.ndarray, lo: np.ndarray, 
                x: np.ndarray, at_lo: np.ndarray, at_hi: np.ndarray) -> bool:
     """Whether ``x`` is the optimum of the QP (cost ``c``, constraints ``lo <= rows x <= hi``:
     the variables' bounds, then ``G``'s rows) with the constraints ``at_lo`` and ``at_hi``
-    active: feasible within 1e-9 relative, and
-    the cost's gradient a combination of the active rows with multipliers of the right signs
-    (non-negative least squares) within 1e-9 of ``|P| |x| + |c|`` (round-off). The cost being
-    strictly convex, such a point is the only optimum."""
+    active: feasible within 1e-9 relative, and the cost's gradient a combination of the active
+    rows with multipliers of the right signs (non-negative least squares) within 1e-9 of
+    ``|P| |x| + |c|`` (round-off). The cost being strictly convex, such a point is the only
+    optimum."""
     ax = rows @ x
     slack = 1e-9 * (1.0 + np.abs(ax))
     if np.any(ax < lo - slack) or np.any(ax > hi + slack):
         return False
     grad = ctl._P @ x + c  # = sum over the active rows of -mu a (at a lower bound), mu >= 0
     active = at_lo | at_hi
-    signed = (np.where(at_hi, -1.0, 1.0)[:, None] * rows)[active]
-    _, residual = scipy.optimize.nnls(signed.T, grad) if active.any() else (None, np.linalg.norm(
-        grad))
+    if active.any():
+        signed = (np.where(at_hi, -1.0, 1.0)[:, None] * rows)[active]
+        residual = scipy.optimize.nnls(signed.T, grad)[1]
+    else:
+        residual = np.linalg.norm(grad)
     scale = np.linalg.norm(ctl._P, 2) * np.linalg.norm(x) + np.linalg.norm(c)
     return residual <= 1e-9 * scale
 

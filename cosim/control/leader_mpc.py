@@ -13,10 +13,11 @@ state (the comfort bound can make a hard v >= 0 infeasible near standstill). Onl
 cost and the rows' bounds change from tick to tick; the Hessian and the rows are set up once.
 
 Solved with DAQP (dual active set, cold-started at every tick: its solution is the exact
-optimum of an active set, a handful of iterations a tick), one persistent model
-(:class:`_DAQPLeaderQP`). The reference is PIQP (interior point, :class:`_PIQPLeaderQP`, tight
-tolerances): ``qp_solver="piqp"`` solves every tick with it (tests compare the two), and a
-tick that DAQP does not solve is solved again with it.
+optimum of an active set, about 3 iterations a tick on the paper's profile), one persistent
+model (:class:`_DAQPLeaderQP`). The reference is PIQP (interior point, the dense solve this
+MPC used before, :class:`_PIQPLeaderQP`): ``qp_solver="piqp"`` solves every tick with it, a
+tick that DAQP does not solve is solved again with it, and the tests compare DAQP's solutions
+with PIQP's polished to the certified optimum on its active set.
 """
 
 from __future__ import annotations
@@ -119,9 +120,10 @@ class _DAQPLeaderQP:
 class _PIQPLeaderQP:
     """The reference: the leader's QP with PIQP's dense interior-point solver (set up on the
     first solve, then updated with the tick's ``c`` and bounds), residual tolerances 1e-9
-    absolute and 1e-10 relative (PIQP's default duality gap: its optima are ~1e-8 off the
-    exact one at degenerate vertices, up to ~1e-6 when the speed limit's slacks carry the
-    cost)."""
+    absolute and 1e-10 relative, PIQP's default duality gap (1e-8 absolute): its solutions
+    are up to ~1e-5 off the exact optimum on the ticks of a closed-loop run (the slacks stay
+    ~1e-6 above their bound: at standstill the leader's inputs ~2e-6 off), ~1e-2 well over the
+    speed limit (costs of ~1e6). Tighter gaps make it fail to converge on some ticks."""
 
     def __init__(self, P: np.ndarray, G: np.ndarray, lb: np.ndarray, ub: np.ndarray):
         self._P, self._G = np.asfortranarray(P), np.asfortranarray(G)
