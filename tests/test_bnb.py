@@ -660,3 +660,40 @@ def test_the_legacy_slack_weight_is_not_exact_and_the_derived_one_is() -> None:
         r = solve(exact, gap_rel=1e-12)
         assert r.status in ("optimal", "inexact") and r.x[i_s] < 1e-6
     assert violated >= 3, violated
+
+
+def test_branching_reads_the_relaxation_within_the_nodes_box() -> None:
+    """A relaxation value just outside its bounds (a node QP meets them up to its tolerance)
+    is read within the box: an event deviation just below its lower bound (a grid point) is
+    on the grid, not between the two points below it (which gave a left child with ub < lb,
+    which DAQP rejects, and a right child with the parent's box); an integer just below its
+    lower bound is integral."""
+    from cosim.solvers.search import Search
+
+    prm = MLDParams.with_(horizon_steps=3, event_grid_points=5)
+    rng = np.random.default_rng(3)
+    case = random_case(rng, prm, events=True)
+    mld = build_mld(case, prm)
+    apply_case(mld, case)
+    p = mld.qp
+    search = Search(p, "piqp", eps=1e-9, feas_tol=1e-8, rel_gap=1e-9, abs_gap=1e-9)
+    ev = p.events
+    g = np.asarray(ev.grid, dtype=float)
+    lb, ub = p.lb.copy(), p.ub.copy()
+    z = np.clip(np.zeros(p.n), lb, ub)
+    lb[ev.e_index], ub[ev.e_index] = g[0], g[-1]
+    z[ev.e_index] = g[0]
+    e0 = int(ev.e_index[0])
+    lb[e0], ub[e0] = g[2], g[4]
+    z[e0] = g[2] - 1e-7
+    assert search._select_event(z, lb, ub)[0] == -1
+    z[e0] = 0.5 * (g[2] + g[3])  # inside: branched between its neighbours
+    assert search._select_event(z, lb, ub) == (e0, g[2], g[3])
+    ints = np.asarray(p.integer)
+    lb[ints], ub[ints] = 1.0, 1.0
+    z[ints] = 1.0
+    z[ev.e_index] = g[0]
+    z[e0] = g[2]
+    z[ints[0]] = 1.0 - 1e-5
+    ub[ints[0]] = 2.0  # not fixed: without the box it would be fractional (floor 0 < lb)
+    assert search._select(z, lb, ub, None)[0] == -1

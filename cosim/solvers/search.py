@@ -219,16 +219,20 @@ class Search:
         """The event deviation farthest from the grid: (index, left upper bound, right lower
         bound); index -1 if every free one is on it."""
         ev = self._ev
-        e = z[ev.e_index]
+        ei = ev.e_index
+        # the relaxation's values within the node's box (the QP meets its bounds up to its
+        # tolerance): a value just below a grid point that is its lower bound would give a
+        # left child with ub < lb and a right child with the parent's box
+        e = np.minimum(np.maximum(z[ei], lb[ei]), ub[ei])
         g = self._grid
         d = np.abs(e[:, None] - g[None, :]).min(axis=1) / self._spacing
-        d = np.where(lb[ev.e_index] < ub[ev.e_index], d, 0.0)
+        d = np.where(lb[ei] < ub[ei], d, 0.0)
         j = int(np.argmax(d))
         if d[j] <= 1e-9:
             return -1, 0.0, 0.0
         k = int(np.searchsorted(g, e[j]))  # g[k-1] < e <= g[k]
         k = min(max(k, 1), g.size - 1)
-        return int(ev.e_index[j]), float(g[k - 1]), float(g[k])
+        return int(ei[j]), float(g[k - 1]), float(g[k])
 
     def _select(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray,
                 violated: np.ndarray | None) -> tuple[int, float, float]:
@@ -242,7 +246,7 @@ class Search:
         frac = None
         ints = self._int
         if ints.size:
-            zi = z[ints]
+            zi = np.minimum(np.maximum(z[ints], lb[ints]), ub[ints])  # within the box, as events
             frac = np.abs(zi - zi.round())
             frac[lb[ints] >= ub[ints]] = 0.0  # fixed
             idx = (frac > self.int_tol).nonzero()[0]
