@@ -7,7 +7,8 @@ grid points. At every node the relaxation's solution is rounded (integers rounde
 deviations snapped to the grid, their epigraph variables set to the exact cell cost) and
 cost-free binaries are greedily flipped to repair violated rows; if that point satisfies every
 constraint it is an incumbent (no extra QP), and it closes the node when it costs no more than
-the node's bound.
+the node's bound. A child carries its parent's warm start for the node solver (DAQP: the
+parent's final active set).
 """
 
 from __future__ import annotations
@@ -276,7 +277,7 @@ class Search:
     def _single_qp(self, lb: np.ndarray, ub: np.ndarray) -> BnBResult:
         """Nothing to branch on: one QP (events fixed: their epigraph fixed by the bounds)."""
         ev = self._ev
-        st, z, n_qp, _ = self._nodes.solve(lb, ub)
+        st, z, n_qp, _, _ = self._nodes.solve(lb, ub)
         if st == OK:
             if ev is not None:
                 j = self._mid.searchsorted(z[ev.e_index])
@@ -302,14 +303,16 @@ class Search:
         inc = _INF
         nodes = qps = failures = propagated = 0
         counter = 0
-        heap: list[tuple[float, int, int, np.ndarray, np.ndarray]] = [(-_INF, 0, 0, lb0, ub0)]
+        # (parent's bound, -depth, counter, lb, ub, the parent's warm start for the node solver)
+        heap: list[tuple[float, int, int, np.ndarray, np.ndarray, object]] = [
+            (-_INF, 0, 0, lb0, ub0, None)]
         status = "optimal"
         bound = _INF
         abs_gap, rel_gap = self.abs_gap, self.rel_gap
         prop = self.propagate
         tighten = self._propagation.tighten
         while heap:
-            nb, depth_neg, _, lb, ub = heapq.heappop(heap)
+            nb, depth_neg, _, lb, ub, start = heapq.heappop(heap)
             if nb >= inc - (abs_gap + rel_gap * abs(inc)):
                 bound = min(bound, nb)
                 heap.clear()
@@ -320,10 +323,10 @@ class Search:
                 continue
             if nodes >= node_limit:
                 status = "node_limit"
-                heapq.heappush(heap, (nb, depth_neg, 0, lb, ub))
+                heapq.heappush(heap, (nb, depth_neg, 0, lb, ub, start))
                 break
             nodes += 1
-            st, z, n_qp, dual = node(lb, ub)
+            st, z, n_qp, dual, active = node(lb, ub, start)
             qps += n_qp
             if st == INFEASIBLE:
                 continue
@@ -361,9 +364,9 @@ class Search:
             lb_r = lb.copy()
             lb_r[j] = right
             counter += 1
-            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb, ub_l))
+            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb, ub_l, active))
             counter += 1
-            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb_r, ub))
+            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb_r, ub, active))
         if heap:
             bound = min(bound, min(h[0] for h in heap))
         if status == "optimal":

@@ -6,9 +6,10 @@ module                     concern
 :mod:`.protocol`           :class:`NodeSolver`, the protocol every adapter follows; verdicts
 :mod:`.piqp_nodes`         :class:`PIQPNodes`: the reference, always installed; also the
                            referee of every other adapter's verdicts
-:mod:`.daqp_nodes`         :class:`DAQPNodes`: DAQP's dual active-set solver, cold-started at
-                           every node; a core dependency since it became the default node
-                           solver (2026-12-23)
+:mod:`.daqp_nodes`         :class:`DAQPNodes`: DAQP's dual active-set solver, a node
+                           warm-started from its parent's active set, a tick's root from the
+                           previous root's; a core dependency since it became the default
+                           node solver (2026-12-23)
 =========================  ===================================================================
 
 :data:`NODE_SOLVERS` maps each adapter's ``name`` (the values of
@@ -135,9 +136,16 @@ class RefereedNodes:
         st, z, dual = self._piqp2.solve(lb, ub)
         return st, z, 2, dual
 
-    def solve(self, lb: np.ndarray,
-              ub: np.ndarray) -> tuple[int, np.ndarray | None, int, float]:
+    def solve(self, lb: np.ndarray, ub: np.ndarray, start: object | None = None
+              ) -> tuple[int, np.ndarray | None, int, float, object | None]:
         """Solve one node relaxation.
+
+        Parameters
+        ----------
+        lb, ub : ndarray
+            The node's variable bounds.
+        start : object, optional
+            The chosen adapter's warm start (the parent node's ``active``).
 
         Returns
         -------
@@ -149,11 +157,15 @@ class RefereedNodes:
             QP solves spent (confirmations and second opinions included).
         dual_obj : float
             See :meth:`NodeSolver.solve`.
+        active : object or None
+            The warm start for this node's children (the chosen adapter's
+            :meth:`NodeSolver.active_set`; None when PIQP solved the node).
         """
         if self._first is None:
-            return self._piqp_solve(lb, ub)
-        st, z, dual = self._first.solve(lb, ub)
+            return (*self._piqp_solve(lb, ub), None)
+        first = self._first
+        st, z, dual = first.solve(lb, ub, start)
         if st == OK:
-            return st, z, 1, dual
+            return st, z, 1, dual, first.active_set()
         st2, z2, n2, dual2 = self._piqp_solve(lb, ub)
-        return st2, z2, 1 + n2, dual2
+        return st2, z2, 1 + n2, dual2, None

@@ -143,9 +143,14 @@ class PIQPNodes:
             self.solver.update(P=p.P, c=p.c, A=p.A, b=p.b, G=p.G, h_l=p.hl, h_u=p.hu)
         self.stale = False
 
-    def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, float]:
-        """See :meth:`NodeSolver.solve` (``dual_obj``: PIQP's dual objective; ``-inf`` when
-        not solved)."""
+    def active_set(self) -> None:
+        """No warm start (an interior-point method starts from its own point)."""
+        return None
+
+    def solve(self, lb: np.ndarray, ub: np.ndarray,
+              start: object | None = None) -> tuple[int, np.ndarray | None, float]:
+        """See :meth:`NodeSolver.solve` (``start`` is ignored; ``dual_obj``: PIQP's dual
+        objective; ``-inf`` when not solved)."""
         if self.stale:
             self._refresh()
         s = self.solver

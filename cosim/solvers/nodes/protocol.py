@@ -19,7 +19,7 @@ class NodeSolver(Protocol):
 
     It is set up once on the problem; when the problem's arrays change (a new tick) its owner
     sets :attr:`stale` and it reads them again at its next solve; per node only the variable
-    bounds change.
+    bounds change, and the node may come with a warm start its parent's solve produced.
 
     Attributes
     ----------
@@ -43,8 +43,17 @@ class NodeSolver(Protocol):
         """True when the solver's package can be imported."""
         ...
 
-    def solve(self, lb: np.ndarray, ub: np.ndarray) -> tuple[int, np.ndarray | None, float]:
-        """Solve the node with variable bounds ``lb``, ``ub``.
+    def active_set(self) -> object | None:
+        """A warm start for the children of the last node solved: the adapter's own token
+        (e.g. an active set), to be passed back as ``start``; None when it has none (or the
+        last solve did not succeed)."""
+        ...
+
+    def solve(self, lb: np.ndarray, ub: np.ndarray,
+              start: object | None = None) -> tuple[int, np.ndarray | None, float]:
+        """Solve the node with variable bounds ``lb``, ``ub``, starting from ``start`` (an
+        :meth:`active_set` of this adapter, normally the parent's; None: its default start).
+        The solution must not depend on ``start`` beyond the solver's tolerances.
 
         Returns
         -------

@@ -1,0 +1,110 @@
+"""DAQP's warm starts at the branch-and-bound's nodes: any start gives the node's solution."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cosim.control.mld import MLDParams
+from cosim.solvers import NODE_SOLVERS, BranchAndBound
+from cosim.solvers.nodes import FAILED, INFEASIBLE, OK, DAQPNodes, PIQPNodes
+from tests.mpc_instances import apply_case, build_mld, random_case
+
+pytestmark = pytest.mark.skipif(not NODE_SOLVERS["daqp"].available(),
+                                reason="daqp not installed")
+
+
+def _ticks(count: int, seed: int):
+    """One follower's MLD and ``count`` ticks of data written into it in turn."""
+    prm = MLDParams.with_(horizon_steps=4, event_grid_points=5)
+    rng = np.random.default_rng(seed)
+    case = random_case(rng, prm, events=True, close=True)
+    mld = build_mld(case, prm)
+    for _ in range(count):
+        apply_case(mld, random_case(rng, prm, vehicle=case.vehicle, r=len(case.in_neighbors),
+                                    events=True, close=True))
+        yield mld
+
+
+def _boxes(p, rng: np.random.Generator, count: int):
+    """Random node boxes of ``p``: integers fixed or left free, events narrowed on the grid."""
+    ints = np.asarray(p.integer)
+    for _ in range(count):
+        lb, ub = p.lb.copy(), p.ub.copy()
+        fix = ints[rng.random(ints.size) < 0.3]
+        val = np.clip(rng.integers(0, 2, fix.size).astype(float), lb[fix], ub[fix])
+        lb[fix] = ub[fix] = val
+        yield lb, ub
+
+
+def test_any_start_gives_the_nodes_solution() -> None:
+    """The solution of a node does not depend on the active set DAQP starts from: the empty
+    one, its parent's, another tick's or an arbitrary one (every constraint marked active on
+    a random side) give the same objective as PIQP, and the same verdict."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for mld in _ticks(6, 11):
+        p = mld.qp
+        daqp_nodes = DAQPNodes(p, eps=1e-9)
+        piqp_nodes = PIQPNodes(p, eps=1e-9, max_iter=500)
+        st0, z0, _ = daqp_nodes.solve(p.lb, p.ub)
+        root_active = daqp_nodes.active_set()
+        assert st0 == OK and root_active is not None
+        arbitrary = daqp_nodes._sense.copy()
+        mutable = arbitrary == 0
+        arbitrary[mutable] = 1 | (2 * rng.integers(0, 2, mutable.sum(), dtype=np.int32))
+        for lb, ub in _boxes(p, rng, 8):
+            ref, zr, _ = piqp_nodes.solve(lb, ub)
+            for start in (None, root_active, arbitrary):
+                st, z, _ = daqp_nodes.solve(lb, ub, start)
+                if ref == INFEASIBLE:
+                    assert st != OK
+                    continue
+                assert ref == OK
+                if st != OK:  # DAQP's false verdicts are the referee's to decide
+                    continue
+                assert np.all(z >= lb - 1e-8) and np.all(z <= ub + 1e-8)
+                gz = p.G @ z
+                assert np.all(gz <= p.hu + 1e-7 * (1 + np.abs(p.hu)))
+                assert np.all(gz >= p.hl - 1e-7 * (1 + np.abs(p.hl)))
+                fr = p.objective(zr)
+                assert abs(p.objective(z) - fr) / max(1.0, abs(fr)) < 1e-7
+                checked += 1
+        daqp_nodes.stale = piqp_nodes.stale = True  # the next tick
+    assert checked > 100
+
+
+def test_a_rejected_update_is_a_failed_node_not_the_previous_solution() -> None:
+    """DAQP rejects bounds with lb > ub (its update returns a negative flag and keeps the
+    previous data: a solve would return the previous node's solution as optimal). The adapter
+    reports the node failed; the next node is solved on its own data."""
+    mld = next(_ticks(1, 2))
+    p = mld.qp
+    nodes = DAQPNodes(p, eps=1e-9)
+    assert nodes.solve(p.lb, p.ub)[0] == OK
+    lb, ub = p.lb.copy(), p.ub.copy()
+    j = int(np.asarray(p.integer)[0])
+    lb[j], ub[j] = 1.0, 0.0
+    st, z, dual = nodes.solve(lb, ub, nodes.active_set())
+    assert (st, z, dual) == (FAILED, None, math.inf) and nodes.active_set() is None
+    st, z, _ = nodes.solve(p.lb, p.ub)
+    ref = PIQPNodes(p, eps=1e-9).solve(p.lb, p.ub)
+    assert st == OK and abs(p.objective(z) - p.objective(ref[1])) < 1e-6 * max(
+        1.0, abs(p.objective(ref[1])))
+
+
+def test_warm_started_search_agrees_with_piqp_tick_by_tick() -> None:
+    """The persistent search with warm-started DAQP nodes (roots from the previous tick's
+    root, children from their parents) and its PIQP twin: the same optima over a sequence of
+    ticks."""
+    gen = _ticks(12, 7)
+    mld = next(gen)
+    bb = BranchAndBound(mld.qp, node_solver="daqp")
+    twin = bb.twin("piqp")
+    for _ in gen:
+        a, b = bb.solve(), twin.solve()
+        assert a.status == b.status
+        if a.status == "optimal":
+            assert abs(a.objective - b.objective) / max(1.0, abs(b.objective)) < 1e-6
