@@ -304,11 +304,23 @@ def _two_variable_qp(h: float) -> NodeProblem:
 
 
 @pytest.mark.skipif(not NODE_SOLVERS["daqp"].available(), reason="daqp not installed")
-def test_daqp_infeasible_verdict_is_confirmed_by_piqp() -> None:
+def test_daqp_infeasible_verdict_is_proven_or_confirmed_by_piqp() -> None:
+    """DAQP's infeasibility verdict is taken when bound propagation proves it (here: x >= 0
+    and x0 + x1 <= -1), else a renewed DAQP and then PIQP decide (x free, x0 + x1 <= -1 and
+    x0 + x1 >= 1: no row's activity is bounded, propagation cannot tell)."""
     r = BranchAndBound(_two_variable_qp(-1.0), node_solver="piqp").solve()
     assert r.status == "infeasible" and r.qp_solves == 1
     d = BranchAndBound(_two_variable_qp(-1.0), node_solver="daqp").solve()
-    assert d.status == "infeasible" and d.qp_solves == 2  # DAQP's verdict, then PIQP's
+    assert d.status == "infeasible" and d.qp_solves == 1  # DAQP's verdict, proven
+    assert d.info["proofs"] == 1 and d.info["rechecks"] == 0
+    free = NodeProblem(P=np.asfortranarray(np.eye(2)), c=np.zeros(2),
+                       G=np.asfortranarray([[1.0, 1.0], [1.0, 1.0]]),
+                       hl=np.array([-math.inf, 1.0]), hu=np.array([-1.0, math.inf]),
+                       lb=np.full(2, -math.inf), ub=np.full(2, math.inf),
+                       integer=np.empty(0, dtype=np.int64))
+    u = BranchAndBound(free, node_solver="daqp").solve()
+    assert u.status == "infeasible" and u.qp_solves == 3  # DAQP, DAQP renewed, PIQP
+    assert u.info["proofs"] == 0 and u.info["renewals"] == 1 and u.info["rechecks"] == 1
     ok = BranchAndBound(_two_variable_qp(1.0), node_solver="daqp").solve()
     assert ok.status == "optimal" and ok.qp_solves == 1
     assert np.allclose(ok.x, [0.5, 0.5], atol=1e-7)

@@ -1,4 +1,5 @@
-"""DAQP's warm starts at the branch-and-bound's nodes: any start gives the node's solution."""
+"""The node solvers' starts and checks: DAQP's warm starts give the node's solution from any
+start, a rejected update is a failed node, infeasibility proofs by bound propagation."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ import numpy as np
 import pytest
 
 from cosim.control.mld import MLDParams
-from cosim.solvers import NODE_SOLVERS, BranchAndBound
+from cosim.solvers import NODE_SOLVERS, BranchAndBound, NodeProblem
 from cosim.solvers.nodes import FAILED, INFEASIBLE, OK, DAQPNodes, PIQPNodes
+from cosim.solvers.propagate import InfeasibilityProof
 from tests.mpc_instances import apply_case, build_mld, random_case
 
 pytestmark = pytest.mark.skipif(not NODE_SOLVERS["daqp"].available(),
@@ -108,3 +110,40 @@ def test_warm_started_search_agrees_with_piqp_tick_by_tick() -> None:
         assert a.status == b.status
         if a.status == "optimal":
             assert abs(a.objective - b.objective) / max(1.0, abs(b.objective)) < 1e-6
+
+
+def _qp(G, hl, hu, lb, ub) -> NodeProblem:
+    n = len(lb)
+    return NodeProblem(P=np.asfortranarray(np.eye(n)), c=np.zeros(n),
+                       G=np.asfortranarray(np.array(G, dtype=float)),
+                       hl=np.array(hl, dtype=float), hu=np.array(hu, dtype=float),
+                       lb=np.array(lb, dtype=float), ub=np.array(ub, dtype=float),
+                       integer=np.empty(0, dtype=np.int64))
+
+
+def test_infeasibility_proof() -> None:
+    """Proven: a row no point of the box meets (x0 + x1 <= 0.5 with x0 >= 1, x1 >= 0); one
+    that needs a column tightened first (x0 <= x1, x1 <= 0.5 with x1 unbounded above, x0 >=
+    1); crossing bounds. Not proven: a box that meets the rows within the tolerance (a row
+    violated by less than it), and random feasible problems."""
+    inf = math.inf
+    assert InfeasibilityProof(_qp([[1, 1]], [-inf], [0.5], [1, 0], [2, 1]), 1e-8).proves(
+        np.array([1.0, 0.0]), np.array([2.0, 1.0]))
+    chain = _qp([[1, -1], [0, 1]], [-inf, -inf], [0.0, 0.5], [1, 0], [2, inf])
+    assert InfeasibilityProof(chain, 1e-8).proves(chain.lb, chain.ub)
+    assert not InfeasibilityProof(chain, 1e-8, rounds=1).proves(chain.lb, chain.ub)
+    assert InfeasibilityProof(chain, 1e-8).proves(np.array([1.0, 0.0]), np.array([0.5, 1.0]))
+    near = _qp([[1, 1]], [-inf], [1.0 - 1e-9], [0.5, 0.5], [1, 1])
+    assert not InfeasibilityProof(near, 1e-8).proves(near.lb, near.ub)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        n, m = 6, 9
+        G = rng.normal(size=(m, n)) * (rng.random((m, n)) < 0.4)
+        lb = np.where(rng.random(n) < 0.2, -inf, rng.uniform(-2, 0, n))
+        ub = np.where(rng.random(n) < 0.2, inf, rng.uniform(0, 2, n))
+        x = np.clip(rng.normal(size=n), np.maximum(lb, -2), np.minimum(ub, 2))
+        gx = G @ x
+        hl = np.where(rng.random(m) < 0.3, -inf, gx - rng.uniform(0, 0.1, m))
+        hu = np.where(rng.random(m) < 0.3, inf, gx + rng.uniform(0, 0.1, m))
+        hu[0] = hl[0] = gx[0]  # an equality-like row met exactly
+        assert not InfeasibilityProof(_qp(G, hl, hu, lb, ub), 1e-8).proves(lb, ub)

@@ -98,14 +98,17 @@ class BnBResult:
     nodes : int
         Nodes whose relaxation was solved.
     qp_solves : int
-        QP solves, PIQP confirmations of DAQP verdicts included.
+        QP solves, PIQP re-checks of DAQP's nodes included.
     time_s : float
         Wall time of the solve (s).
     bound : float
         Lower bound on the optimum proven at the end.
     info : dict
         Diagnostics: ``failures`` (node QPs that failed), ``propagated`` (nodes closed by
-        bound propagation); :func:`cosim.solvers.solve` adds ``reformulated`` (or ``error``).
+        bound propagation), ``rechecks`` (PIQP re-solves of another node solver's nodes),
+        ``proofs`` (its infeasibility verdicts accepted on a propagation proof), ``renewals``
+        (its second opinions from a renewed model);
+        :func:`cosim.solvers.solve` adds ``reformulated`` (or ``error``).
     """
 
     status: str

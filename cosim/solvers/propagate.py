@@ -17,7 +17,7 @@ import numpy as np
 
 from .problem import NodeProblem
 
-__all__ = ["BoundPropagation"]
+__all__ = ["BoundPropagation", "InfeasibilityProof"]
 
 _INF = math.inf
 
@@ -157,3 +157,113 @@ class BoundPropagation:
             if not changed:
                 break
         return True
+
+
+class InfeasibilityProof:
+    """A proof that a node's box holds no point meeting every row within the feasibility
+    tolerance: activity-bound propagation over all columns (continuous ones included, no
+    integrality), prepared once per tick.
+
+    Per round, every row's smallest and largest activity over the box (a sum with one
+    infinite term or none: the rest is finite) either cannot meet a side of the row, which
+    proves the node empty, or bounds each column it involves (``z_j <= L_j + (hu - amin) /
+    g_j`` for ``g_j > 0``, and the three other cases); a column whose bounds cross proves it
+    empty too. The rows (``hl <= G z <= hu`` and the equalities ``A z = b``) are widened by
+    ``feas_tol (1 + |bound|)``, as the search's incumbents are checked, and the proof needs a
+    margin of ``1e-9 (1 + |value|)`` beyond them: it is a proof for the widened rows, so the
+    node holds no incumbent the search could accept and its relaxation is empty within that
+    tolerance.
+
+    Parameters
+    ----------
+    problem : NodeProblem
+        The problem (its arrays may change between ticks: call :meth:`invalidate`).
+    feas_tol : float
+        The search's row tolerance.
+    rounds : int
+        Propagation rounds at most.
+    """
+
+    def __init__(self, problem: NodeProblem, feas_tol: float, rounds: int = 4):
+        self.problem = problem
+        self.feas_tol = feas_tol
+        self.rounds = int(rounds)
+        self._ready = False
+
+    def invalidate(self) -> None:
+        """The problem's arrays changed: prepare again at the next call."""
+        self._ready = False
+
+    def _prepare(self) -> None:
+        p = self.problem
+        tol = self.feas_tol
+        G, hl, hu = p.G, p.hl, p.hu
+        if p.A is not None and p.A.shape[0]:
+            G = np.vstack([G, p.A])
+            hl = np.r_[hl, p.b]
+            hu = np.r_[hu, p.b]
+        with np.errstate(invalid="ignore"):
+            self._hu = hu + tol * (1.0 + np.abs(hu))
+            self._hl = hl - tol * (1.0 + np.abs(hl))
+        self._G = G
+        self._Gp, self._Gn = np.maximum(G, 0.0), np.minimum(G, 0.0)
+        self._Pf, self._Nf = (G > 0.0).astype(float), (G < 0.0).astype(float)
+        # the nonzeros by column (for the columns' bounds): row, column, value
+        cols, rows = np.nonzero(G.T)
+        g = G[rows, cols]
+        self._r, self._c, self._pos, self._inv = rows, cols, g > 0.0, 1.0 / g
+        self._cols, self._starts = np.unique(cols, return_index=True)
+        self._ready = True
+
+    def proves(self, lb: np.ndarray, ub: np.ndarray) -> bool:
+        """True when the box ``[lb, ub]`` (not changed) is proven to hold no point meeting
+        the widened rows; False when the propagation cannot tell."""
+        if not self._ready:
+            self._prepare()
+        lb = lb.copy()
+        ub = ub.copy()
+        if self._G.shape[0] == 0:
+            return bool((lb > ub).any())
+        hu, hl = self._hu, self._hl
+        r, c, pos, inv = self._r, self._c, self._pos, self._inv
+        cols, starts = self._cols, self._starts
+        for k in range(self.rounds):
+            if (lb > ub + 1e-9 * (1.0 + np.abs(ub))).any():
+                return True
+            lo_inf, hi_inf = np.isneginf(lb), np.isposinf(ub)
+            L = np.where(lo_inf, 0.0, lb)
+            U = np.where(hi_inf, 0.0, ub)
+            amin = self._Gp @ L + self._Gn @ U  # the finite part of the smallest activity
+            amax = self._Gp @ U + self._Gn @ L
+            lo_f, hi_f = lo_inf.astype(float), hi_inf.astype(float)
+            nmin = self._Pf @ lo_f + self._Nf @ hi_f  # its number of infinite terms
+            nmax = self._Pf @ hi_f + self._Nf @ lo_f
+            with np.errstate(invalid="ignore"):
+                if ((nmin == 0.0) & (amin > hu + 1e-9 * (1.0 + np.abs(amin)))).any() or (
+                        (nmax == 0.0) & (amax < hl - 1e-9 * (1.0 + np.abs(amax)))).any():
+                    return True
+            if k == self.rounds - 1:
+                break
+            # each nonzero bounds its column where the rest of its row's activity is finite:
+            # z_j <= L_j + (hu - amin) / g_j (g_j > 0) or z_j >= U_j + (hu - amin) / g_j
+            # (g_j < 0) from the upper side, the mirror images from the lower one
+            Lc, Uc = L[c], U[c]
+            lo_c, hi_c = lo_inf[c], hi_inf[c]
+            nmin_r, nmax_r = nmin[r], nmax[r]
+            ok_min = (nmin_r == 0.0) | ((nmin_r == 1.0) & np.where(pos, lo_c, hi_c))
+            ok_max = (nmax_r == 0.0) | ((nmax_r == 1.0) & np.where(pos, hi_c, lo_c))
+            with np.errstate(invalid="ignore", over="ignore"):
+                from_hu = np.where(ok_min, np.where(pos, Lc, Uc) + (hu - amin)[r] * inv, np.nan)
+                from_hl = np.where(ok_max, np.where(pos, Uc, Lc) - (amax - hl)[r] * inv, np.nan)
+            # upper bounds: from_hu of positive entries, from_hl of negative ones
+            upper = np.where(pos, from_hu, from_hl)
+            lower = np.where(pos, from_hl, from_hu)
+            upper[np.isnan(upper)] = np.inf
+            lower[np.isnan(lower)] = -np.inf
+            up = np.minimum.reduceat(upper, starts)
+            dn = np.maximum.reduceat(lower, starts)
+            if not ((up < ub[cols]).any() or (dn > lb[cols]).any()):
+                break
+            ub[cols] = np.minimum(ub[cols], up)
+            lb[cols] = np.maximum(lb[cols], dn)
+        return False

@@ -132,7 +132,8 @@ class Search:
         self.rel_gap = rel_gap
         self.abs_gap = abs_gap
         self._nodes = RefereedNodes(prob, node_solver, eps=eps,
-                                    sparse=piqp_backend == "sparse", gap_rel=gap_rel)
+                                    sparse=piqp_backend == "sparse", gap_rel=gap_rel,
+                                    feas_tol=feas_tol)
         self._int = np.asarray(prob.integer, dtype=np.int64)
         ev = prob.events
         self._ev = ev
@@ -155,6 +156,15 @@ class Search:
         propagation read them again when next needed."""
         self._propagation.invalidate()
         self._nodes.mark_stale()
+
+    def _counts(self, since: dict[str, int] | None = None) -> dict[str, int]:
+        """The node solvers' counters (``rechecks``, ``proofs``, ``renewals``: see
+        :class:`~cosim.solvers.nodes.RefereedNodes`), since ``since`` if given."""
+        nodes = self._nodes
+        now = {"rechecks": nodes.rechecks, "proofs": nodes.proofs, "renewals": nodes.renewals}
+        if since is None:
+            return now
+        return {k: v - since[k] for k, v in now.items()}
 
     # -- rounding and branching ------------------------------------------------------------
 
@@ -215,10 +225,10 @@ class Search:
                     break
         return gz, total
 
-    def _select_event(self, z: np.ndarray, lb: np.ndarray,
-                      ub: np.ndarray) -> tuple[int, float, float]:
+    def _select_event(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                      on_grid: float = 1e-9) -> tuple[int, float, float]:
         """The event deviation farthest from the grid: (index, left upper bound, right lower
-        bound); index -1 if every free one is on it."""
+        bound); index -1 if every free one is on it (within ``on_grid`` grid spacings)."""
         ev = self._ev
         ei = ev.e_index
         # the relaxation's values within the node's box (the QP meets its bounds up to its
@@ -229,7 +239,7 @@ class Search:
         d = np.abs(e[:, None] - g[None, :]).min(axis=1) / self._spacing
         d = np.where(lb[ei] < ub[ei], d, 0.0)
         j = int(np.argmax(d))
-        if d[j] <= 1e-9:
+        if d[j] <= on_grid:
             return -1, 0.0, 0.0
         k = int(np.searchsorted(g, e[j]))  # g[k-1] < e <= g[k]
         k = min(max(k, 1), g.size - 1)
@@ -277,17 +287,17 @@ class Search:
     def _single_qp(self, lb: np.ndarray, ub: np.ndarray) -> BnBResult:
         """Nothing to branch on: one QP (events fixed: their epigraph fixed by the bounds)."""
         ev = self._ev
+        counts = self._counts()
         st, z, n_qp, _, _ = self._nodes.solve(lb, ub)
+        info = {"failures": int(st == FAILED), "propagated": 0, **self._counts(counts)}
         if st == OK:
             if ev is not None:
                 j = self._mid.searchsorted(z[ev.e_index])
                 z[ev.t_index] = self._phi[self._gi, j]
             obj = self.problem.objective(z)
-            return BnBResult("optimal", z, obj, 1, n_qp, 0.0, bound=obj,
-                             info={"failures": 0, "propagated": 0})
+            return BnBResult("optimal", z, obj, 1, n_qp, 0.0, bound=obj, info=info)
         status = "infeasible" if st == INFEASIBLE else "error"
-        return BnBResult(status, None, _INF, 1, n_qp, 0.0,
-                         info={"failures": int(st == FAILED), "propagated": 0})
+        return BnBResult(status, None, _INF, 1, n_qp, 0.0, info=info)
 
     def run(self, lb0: np.ndarray, ub0: np.ndarray, node_limit: int) -> BnBResult:
         """Search from the root box ``[lb0, ub0]`` (changed in place) with at most
@@ -298,6 +308,7 @@ class Search:
         if not (J.size and (lb0[J] < ub0[J]).any()):  # every integer and event fixed
             return self._single_qp(lb0, ub0)
         node = self._nodes.solve
+        counts = self._counts()
         tick = _TickData(p, ints, self.feas_tol)
         inc_z: np.ndarray | None = None
         inc = _INF
@@ -355,6 +366,12 @@ class Search:
                     j, left, right = self._select_event(z, lb, ub)
             if j < 0:
                 j, left, right = self._select(z, lb, ub, rnd.violated)
+            if j < 0 and ev is not None and rnd.point is not None:
+                # the rounded point is feasible but costs more than the relaxation: an event
+                # within 1e-9 spacings of the grid point whose cost the rounding charges (a
+                # QP's tolerance) is branched on too (each branch leaves it a smaller part of
+                # the grid: the search still ends)
+                j, left, right = self._select_event(z, lb, ub, on_grid=0.0)
             if j < 0:
                 # nothing fractional, yet the rounded point is not feasible: numerical trouble
                 failures += 1
@@ -376,4 +393,5 @@ class Search:
                 status = "inexact"
         bound = min(bound, inc)
         return BnBResult(status, inc_z, inc, nodes, qps, 0.0, bound=bound,
-                         info={"failures": failures, "propagated": propagated})
+                         info={"failures": failures, "propagated": propagated,
+                               **self._counts(counts)})

@@ -15,8 +15,9 @@ module                     concern
 :data:`NODE_SOLVERS` maps each adapter's ``name`` (the values of
 ``controller.smpc.node_solver``) to its class; :func:`node_solver_class` looks one up with an
 error naming the key and the choices. :class:`RefereedNodes` is what the search calls: the
-chosen adapter first; every verdict other than "solved" (infeasible, failed) is re-solved by
-PIQP, and a PIQP failure (in practice an infeasible node whose certificate the strict
+chosen adapter first; PIQP re-solves what can be wrong (a solution that does not meet the
+node's constraints, an infeasibility verdict that bound propagation does not prove, a
+failure), and a PIQP failure (in practice an infeasible node whose certificate the strict
 tolerance does not accept) gets a second opinion from a PIQP instance with a looser
 infeasibility tolerance and more iterations.
 
@@ -32,6 +33,7 @@ from types import MappingProxyType
 import numpy as np
 
 from ..problem import NodeProblem
+from ..propagate import InfeasibilityProof
 from .daqp_nodes import DAQPNodes
 from .piqp_nodes import PIQPNodes
 from .protocol import FAILED, INFEASIBLE, OK, NodeSolver
@@ -86,7 +88,19 @@ class RefereedNodes:
     """The node QPs of one search: the chosen adapter, PIQP as reference and referee.
 
     With ``node_solver = "piqp"`` every node is solved by PIQP. Otherwise the chosen adapter
-    solves first and every verdict other than solved is re-solved by PIQP (which then decides).
+    solves first, and its answer is taken when it can be checked:
+
+    * a solution that meets the node's bounds and rows within ``feas_tol`` (scaled by
+      ``1 + |bound|``, as the search checks its incumbents): a wrong solution, e.g. from a
+      start the adapter mishandled, is never passed on;
+    * an infeasibility verdict that :class:`~cosim.solvers.propagate.InfeasibilityProof`
+      proves (DAQP's verdicts come without a certificate, and some are false).
+
+    Any other answer (a solution that does not meet them, an unproven verdict, a failure) gets
+    a second opinion from the same adapter renewed (:meth:`NodeSolver.renew`: without the
+    state its earlier solves left), taken under the same check; what remains is re-solved by
+    PIQP, which decides.
+
     A PIQP failure gets a second opinion from a PIQP instance with infeasibility tolerance 1e-7
     and 500 iterations, set up only when first needed. ``gap_rel`` goes to both PIQP instances
     (see :class:`PIQPNodes`).
@@ -103,19 +117,35 @@ class RefereedNodes:
         PIQP's sparse backend (see :class:`PIQPNodes`).
     gap_rel : float
         See :class:`PIQPNodes`.
+    feas_tol : float
+        The tolerance of the chosen adapter's solutions and of the infeasibility proofs (the
+        search's row tolerance).
+
+    Attributes
+    ----------
+    rechecks : int
+        PIQP re-solves of the chosen adapter's nodes so far.
+    proofs : int
+        Infeasibility verdicts accepted on a proof so far.
+    renewals : int
+        Second opinions of the renewed adapter so far.
     """
 
     def __init__(self, prob: NodeProblem, node_solver: str, *, eps: float, sparse: bool,
-                 gap_rel: float = 0.0):
+                 gap_rel: float = 0.0, feas_tol: float = 1e-8):
         self.prob = prob
         self._eps = eps
         self._sparse = sparse
         self._gap_rel = gap_rel
+        self._feas_tol = feas_tol
         self._piqp = PIQPNodes(prob, eps=eps, sparse=sparse, gap_rel=gap_rel)
         self._piqp2: PIQPNodes | None = None
         self._first: NodeSolver | None = None
         if node_solver != PIQPNodes.name:
             self._first = node_solver_class(node_solver)(prob, eps=eps, sparse=sparse)
+        self._proof = InfeasibilityProof(prob, feas_tol)
+        self._rows: tuple[np.ndarray, np.ndarray] | None = None  # widened row bounds
+        self.rechecks = self.proofs = self.renewals = 0
 
     def mark_stale(self) -> None:
         """The problem's arrays changed: every solver reads them again at its next solve."""
@@ -124,6 +154,27 @@ class RefereedNodes:
             self._piqp2.stale = True
         if self._first is not None:
             self._first.stale = True
+        self._proof.invalidate()
+        self._rows = None
+
+    def _meets(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> bool:
+        """Whether ``z`` meets the node's bounds and rows within the tolerance."""
+        p, tol = self.prob, self._feas_tol
+        if self._rows is None:
+            with np.errstate(invalid="ignore"):
+                self._rows = (p.hl - tol * (1.0 + np.abs(p.hl)),
+                              p.hu + tol * (1.0 + np.abs(p.hu)))
+        with np.errstate(invalid="ignore"):
+            if ((z < lb - tol * (1.0 + np.abs(lb))).any()
+                    or (z > ub + tol * (1.0 + np.abs(ub))).any()):
+                return False
+        hl, hu = self._rows
+        gz = p.G @ z
+        if (gz > hu).any() or (gz < hl).any():
+            return False
+        if p.A is not None and p.A.shape[0]:
+            return not (np.abs(p.A @ z - p.b) > tol * (1.0 + np.abs(p.b))).any()
+        return True
 
     def _piqp_solve(self, lb: np.ndarray,
                     ub: np.ndarray) -> tuple[int, np.ndarray | None, int, float]:
@@ -150,7 +201,8 @@ class RefereedNodes:
         Returns
         -------
         status : int
-            :data:`OK`, :data:`INFEASIBLE` or :data:`FAILED` (the referee's verdict).
+            :data:`OK`, :data:`INFEASIBLE` or :data:`FAILED` (the referee's verdict, or the
+            chosen adapter's when it needs none).
         z : ndarray or None
             The solution.
         qp_solves : int
@@ -165,7 +217,18 @@ class RefereedNodes:
             return (*self._piqp_solve(lb, ub), None)
         first = self._first
         st, z, dual = first.solve(lb, ub, start)
-        if st == OK:
+        if st == OK and self._meets(z, lb, ub):
             return st, z, 1, dual, first.active_set()
+        proof = self._proof
+        if st == INFEASIBLE and proof.proves(lb, ub):
+            self.proofs += 1
+            return st, None, 1, dual, None
+        # a second opinion of the same solver without the state of its earlier solves
+        self.renewals += 1
+        first.renew()
+        st, z, dual = first.solve(lb, ub)
+        if st == OK and self._meets(z, lb, ub):
+            return st, z, 2, dual, first.active_set()
+        self.rechecks += 1
         st2, z2, n2, dual2 = self._piqp_solve(lb, ub)
-        return st2, z2, 1 + n2, dual2, None
+        return st2, z2, 2 + n2, dual2, None

@@ -41,7 +41,7 @@ class DAQPNodes:
     prob : NodeProblem
         The problem.
     eps : float
-        Unused (DAQP runs with primal tolerance 1e-9, proximal 1e-6, 2000 iterations).
+        Unused (DAQP runs with primal tolerance 1e-8, proximal 1e-6, 2000 iterations).
     sparse : bool
         Unused (DAQP is dense).
     """
@@ -101,7 +101,7 @@ class DAQPNodes:
         if not self._setup:
             self._H[:] = p.P
             flag, _ = self.model.setup(self._H, p.c, self._Acat, self._bu, self._bl, self._sense)
-            self.model.settings = {"primal_tol": 1e-9, "eps_prox": 1e-6, "iter_limit": 2000}
+            self.model.settings = {"primal_tol": 1e-8, "eps_prox": 1e-6, "iter_limit": 2000}
             self._setup = flag >= 0
             self.stale = not self._setup
             return flag
@@ -113,6 +113,19 @@ class DAQPNodes:
         # the model keeps its H (and its factorisation)
         return self.model.update(f=p.c, A=self._Acat, bupper=self._bu, blower=self._bl,
                                  sense=start)
+
+    def renew(self) -> None:
+        """A fresh model at the next solve (set up again, started from the empty set): DAQP's
+        verdicts depend on the state its earlier solves left (measured on a PER 0.6, r = 9
+        run: a fresh model solved 110 of the 120 nodes a persistent one called infeasible
+        without a proof)."""
+        import daqp
+
+        self.model = daqp.Model()
+        self._setup = False
+        self.stale = True
+        self._root_start = self._sense
+        self._active = None
 
     def active_set(self) -> np.ndarray | None:
         """The active set of the last solve if it was solved (its constraint types with the

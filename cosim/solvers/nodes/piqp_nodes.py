@@ -143,6 +143,12 @@ class PIQPNodes:
             self.solver.update(P=p.P, c=p.c, A=p.A, b=p.b, G=p.G, h_l=p.hl, h_u=p.hu)
         self.stale = False
 
+    def renew(self) -> None:
+        """Set up again at the next solve."""
+        self._setup = False
+        self.stale = True
+        self._pmask = self._gmask = self._amask = None
+
     def active_set(self) -> None:
         """No warm start (an interior-point method starts from its own point)."""
         return None

@@ -43,6 +43,10 @@ class NodeSolver(Protocol):
         """True when the solver's package can be imported."""
         ...
 
+    def renew(self) -> None:
+        """Forget every state earlier solves left: set up afresh at the next solve."""
+        ...
+
     def active_set(self) -> object | None:
         """A warm start for the children of the last node solved: the adapter's own token
         (e.g. an active set), to be passed back as ``start``; None when it has none (or the
