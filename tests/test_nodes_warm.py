@@ -10,7 +10,15 @@ import pytest
 
 from cosim.control.mld import MLDParams
 from cosim.solvers import NODE_SOLVERS, BranchAndBound, NodeProblem
-from cosim.solvers.nodes import FAILED, INFEASIBLE, OK, DAQPNodes, PIQPNodes
+from cosim.solvers.nodes import (
+    FAILED,
+    INFEASIBLE,
+    OK,
+    DAQPNodes,
+    NodeAudit,
+    PIQPNodes,
+    RefereedNodes,
+)
 from cosim.solvers.propagate import InfeasibilityProof
 from tests.mpc_instances import apply_case, build_mld, random_case
 
@@ -147,3 +155,36 @@ def test_infeasibility_proof() -> None:
         hu = np.where(rng.random(m) < 0.3, inf, gx + rng.uniform(0, 0.1, m))
         hu[0] = hl[0] = gx[0]  # an equality-like row met exactly
         assert not InfeasibilityProof(_qp(G, hl, hu, lb, ub), 1e-8).proves(lb, ub)
+
+
+def _audited_ticks(count: int, seed: int) -> NodeAudit:
+    audit = NodeAudit()
+    gen = _ticks(count, seed)
+    mld = next(gen)
+    bb = BranchAndBound(mld.qp, node_solver="daqp", audit=audit)
+    for _ in gen:
+        bb.solve()
+    return audit
+
+
+def test_the_node_audit_catches_wrong_solutions_from_a_stale_start(monkeypatch) -> None:
+    """The replay's node audit (every node answer taken without PIQP solved by PIQP too)
+    is clean for the warm-started adapter, and catches the 2026-12-23 class of bug: a warm
+    start on stale data (here: a node with a start solved without its new bounds, so DAQP
+    returns the previous node's solution), even where the solution check is fooled (here:
+    switched off)."""
+    clean = _audited_ticks(40, 4)
+    assert clean.children > 20 and clean.nodes >= clean.roots + clean.children - 5
+    assert clean.max_rel_diff < 1e-6 and clean.disagreements == 0
+    solve = DAQPNodes.solve
+
+    def stale(self, lb, ub, start=None):
+        if start is not None and not self.stale:  # the previous node's bounds kept
+            x, _, flag, _ = self.model.solve()
+            return (OK, np.array(x), math.inf) if flag >= 1 else (FAILED, None, math.inf)
+        return solve(self, lb, ub, start)
+
+    monkeypatch.setattr(DAQPNodes, "solve", stale)
+    monkeypatch.setattr(RefereedNodes, "_meets", lambda self, z, lb, ub: True)
+    wrong = _audited_ticks(40, 4)
+    assert wrong.max_rel_diff > 1e-6 or wrong.disagreements > 0

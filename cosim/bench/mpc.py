@@ -450,8 +450,25 @@ def _replay_markdown(result: dict[str, Any]) -> str:
                          f"({d['shadow_objective']:.9g})")
         if r["no_result"]:
             lines.append(f"- {r['no_result']} ticks whose solve raised (not compared)")
+        run = ", ".join(f"{k} = {v}" for k, v in r["overrides"].items()) or "defaults"
+        c = r.get("run_counts")
+        if c:
+            lines.append(f"- {run}: {c['nodes']} nodes, {c['qp_solves']} QP solves, "
+                         f"{c['rechecks']} PIQP re-checks, {c['proofs']} infeasibility "
+                         f"proofs, {c['renewals']} renewals")
+        a = r.get("node_audit")
+        if a:
+            per_root = a["root_iterations"] / max(a["roots"], 1)
+            per_child = a["child_iterations"] / max(a["children"], 1)
+            lines.append(f"- {run}, node audit: {a['nodes']} node answers, max rel. "
+                         f"difference {a['max_rel_diff']:.1e}, {a['disagreements']} verdict "
+                         f"disagreements, {a['piqp_failed']} PIQP failures; iterations "
+                         f"{per_root:.1f} per root ({a['roots']}), {per_child:.1f} per further "
+                         f"node ({a['children']}); {r['twin_mismatches']} twin mismatches")
     lines += ["", "Relative differences are |f_shadow - f_run| / max(1, |f_run|) on the ticks "
-              "both solved to optimality.", ""]
+              "both solved to optimality. The node audit: a twin with the run's node solver "
+              "(its tick results equal the run's unless counted as twin mismatches) has every "
+              "node answer it takes without PIQP solved by PIQP too.", ""]
     return "\n".join(lines)
 
 

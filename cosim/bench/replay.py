@@ -14,6 +14,16 @@ Reported per run: follower ticks, ticks compared (both optimal), the largest rel
 objective difference ``|f_shadow - f_run| / max(1, |f_run|)`` and where, the ticks whose
 statuses differ, and the node-limit ticks of each. Command: ``cosim bench mpc -o
 replay="channel.per=0.6;topology.r=9"`` (see :func:`cosim.bench.mpc.run_benchmark`).
+
+A tick's optimum can be right while some of its node answers were wrong (a wrong node
+solution from a mishandled warm start may only cost nodes, or be pruned away). So the node
+answers are audited too: a second twin with the run's own node solver (the same data in the
+same order, hence the same warm starts and solver states as the run's: its tick results are
+checked to equal the run's bit for bit) has every node answer it takes without PIQP solved by
+PIQP as well (:class:`~cosim.solvers.nodes.NodeAudit`): the largest relative difference of
+the node optima and the nodes whose verdicts differ. The run's own counters are summed too
+(nodes, QP solves, PIQP re-checks, infeasibility proofs, renewals) and the audited twin's
+iterations per root and per further node.
 """
 
 from __future__ import annotations
@@ -24,7 +34,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from ..solvers import NODE_SOLVERS, BranchAndBound
-from ..solvers.nodes import node_solver_class
+from ..solvers.nodes import NodeAudit, node_solver_class
 
 __all__ = ["ShadowSolves", "TickDisagreement", "replay_run"]
 
@@ -49,6 +59,9 @@ class ShadowSolves:
     shadow : str, optional
         The shadow's node solver (a key of :data:`cosim.solvers.NODE_SOLVERS`); default: the
         first installed one other than the controller's.
+    audit : bool
+        Audit the node answers of the run's node solver (see the module); not done when it
+        is PIQP.
 
     Attributes
     ----------
@@ -67,9 +80,16 @@ class ShadowSolves:
         The ticks whose statuses differ.
     node_limit_ticks, shadow_node_limit_ticks : int
         Ticks at the node limit, in the run and in the shadow.
+    node_audit : NodeAudit or None
+        The audit of the node answers (None without one).
+    twin_mismatches : int
+        Ticks whose audited twin's result differs from the run's (status or objective).
+    run_counts : dict
+        The run's nodes, QP solves, PIQP re-checks, proofs and renewals, summed over its
+        ticks.
     """
 
-    def __init__(self, shadow: str | None = None):
+    def __init__(self, shadow: str | None = None, audit: bool = True):
         if shadow is not None:
             node_solver_class(shadow, "shadow")
         self.shadow = shadow
@@ -80,6 +100,12 @@ class ShadowSolves:
         self.disagreements: list[TickDisagreement] = []
         self.node_limit_ticks = self.shadow_node_limit_ticks = 0
         self._twins: dict[int, BranchAndBound] = {}
+        self._audit_on = audit
+        self.node_audit: NodeAudit | None = None
+        self._audited: dict[int, BranchAndBound] = {}
+        self.twin_mismatches = 0
+        self.run_counts = {"nodes": 0, "qp_solves": 0, "rechecks": 0, "proofs": 0,
+                           "renewals": 0}
 
     def _twin(self, vehicle: int, bnb: BranchAndBound) -> BranchAndBound:
         """The vehicle's shadow, built on its first tick (or for a new controller)."""
@@ -91,6 +117,17 @@ class ShadowSolves:
             self.node_solvers = (bnb.node_solver, other)
         return twin
 
+    def _audited_twin(self, vehicle: int, bnb: BranchAndBound) -> BranchAndBound | None:
+        """The vehicle's audited twin (the run's node solver), built on its first tick."""
+        if not self._audit_on or bnb.node_solver == "piqp":
+            return None
+        twin = self._audited.get(vehicle)
+        if twin is None or twin.problem is not bnb.problem:
+            if self.node_audit is None:
+                self.node_audit = NodeAudit()
+            twin = self._audited[vehicle] = bnb.twin(bnb.node_solver, audit=self.node_audit)
+        return twin
+
     def offer(self, vehicle: int, tick: int, controller: Any) -> None:
         """Called after follower ``vehicle``'s tick ``tick``: solve it again, compare."""
         bnb = getattr(controller, "bnb", None)
@@ -100,6 +137,17 @@ class ShadowSolves:
         if res is None:  # the tick's update or solve raised (the controller applied u_min)
             self.no_result += 1
             return
+        counts = self.run_counts
+        counts["nodes"] += res.nodes
+        counts["qp_solves"] += res.qp_solves
+        for k in ("rechecks", "proofs", "renewals"):
+            counts[k] += int(res.info.get(k, 0))
+        audited = self._audited_twin(vehicle, bnb)
+        if audited is not None:
+            again = audited.solve()
+            if again.status != res.status or not (again.objective == res.objective or (
+                    math.isnan(again.objective) and math.isnan(res.objective))):
+                self.twin_mismatches += 1
         shadow = self._twin(vehicle, bnb).solve()
         self.ticks += 1
         self.node_limit_ticks += res.status == "node_limit"
@@ -119,17 +167,20 @@ class ShadowSolves:
 
     def summary(self) -> dict[str, Any]:
         """The figures as a plain dict (the attributes; ``status_disagreements``: their
-        count, ``disagreements``: each as a dict)."""
+        count, ``disagreements`` and ``node_audit``: as dicts)."""
         return {"node_solvers": self.node_solvers, "ticks": self.ticks,
                 "compared": self.compared, "no_result": self.no_result,
                 "max_rel_diff": self.max_rel_diff, "worst": self.worst,
                 "status_disagreements": len(self.disagreements),
                 "disagreements": [asdict(d) for d in self.disagreements],
                 "node_limit_ticks": self.node_limit_ticks,
-                "shadow_node_limit_ticks": self.shadow_node_limit_ticks}
+                "shadow_node_limit_ticks": self.shadow_node_limit_ticks,
+                "run_counts": dict(self.run_counts),
+                "node_audit": asdict(self.node_audit) if self.node_audit is not None else None,
+                "twin_mismatches": self.twin_mismatches}
 
 
-def replay_run(scenario: Any, shadow: str | None = None) -> dict[str, Any]:
+def replay_run(scenario: Any, shadow: str | None = None, audit: bool = True) -> dict[str, Any]:
     """Run a scenario with every follower tick also solved by a shadow (see the module).
 
     Parameters
@@ -138,6 +189,8 @@ def replay_run(scenario: Any, shadow: str | None = None) -> dict[str, Any]:
         The run (its follower controller should be the SMPC: a linear one offers nothing).
     shadow : str, optional
         The shadow's node solver (default: the first installed one other than the run's).
+    audit : bool
+        Audit the node answers too (see the module).
 
     Returns
     -------
@@ -146,7 +199,7 @@ def replay_run(scenario: Any, shadow: str | None = None) -> dict[str, Any]:
     """
     from ..simulate import run
 
-    sink = ShadowSolves(shadow)
+    sink = ShadowSolves(shadow, audit=audit)
     t0 = time.perf_counter()
     run(scenario, miqp_dump=sink)
     return {**sink.summary(), "wall_s": time.perf_counter() - t0}

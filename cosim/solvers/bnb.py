@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from .miqp import MIQP
-from .nodes import node_solver_class
+from .nodes import NodeAudit, node_solver_class
 from .presolve import Reduction, root_box, split_rows
 from .problem import BnBResult, NodeProblem
 from .reformulate import from_miqp, to_export
@@ -53,8 +53,8 @@ class BranchAndBound:
         The problem; its arrays may be rewritten in place between solves (same shapes).
     node_solver : str
         QP solver at the nodes, a key of :data:`cosim.solvers.nodes.NODE_SOLVERS` (``piqp``,
-        ``daqp``). With any other than ``piqp``, every infeasibility verdict and every
-        failure is re-checked with PIQP.
+        ``daqp``). With any other than ``piqp``, its answers are checked and what the checks
+        do not confirm is re-solved by PIQP (see :class:`cosim.solvers.nodes.RefereedNodes`).
     node_limit : int
         Largest number of nodes per solve.
     eps : float
@@ -80,6 +80,9 @@ class BranchAndBound:
         ``eps``. Positive: one that ran into PIQP's iteration limit also counts when its
         residuals meet ``eps`` and its duality gap is at most ``gap_rel max(1, |objective|)``
         (for objectives of ~1e6, which no absolute gap of 1e-9 can be met on).
+    audit : NodeAudit, optional
+        Where to record the audit of the node answers taken without PIQP (each solved by PIQP
+        too: a check for the tick replay, :mod:`cosim.bench.replay`); None: no audit.
 
     Raises
     ------
@@ -92,7 +95,8 @@ class BranchAndBound:
                  node_limit: int = 5000, eps: float = 1e-9, feas_tol: float = 1e-8,
                  rel_gap: float = 1e-9, abs_gap: float = 1e-9, max_structures: int = 256,
                  branching: str = "first", propagate: bool | str | None = None,
-                 piqp_backend: str = "sparse", gap_rel: float = 0.0):
+                 piqp_backend: str = "sparse", gap_rel: float = 0.0,
+                 audit: NodeAudit | None = None):
         if piqp_backend not in ("dense", "sparse"):
             raise ValueError(f"piqp_backend must be 'dense' or 'sparse', got {piqp_backend!r}")
         node_solver_class(node_solver)  # a clear error for an unknown or missing one
@@ -108,6 +112,7 @@ class BranchAndBound:
         self.feas_tol = feas_tol
         self.max_structures = int(max_structures)
         self._cache: dict[bytes, tuple[Reduction, Search]] = {}
+        self._audit = audit
         self._int = np.asarray(problem.integer, dtype=np.int64)
         ev = problem.events
         self._grid = np.asarray(ev.grid, dtype=float) if ev is not None else None
@@ -118,13 +123,15 @@ class BranchAndBound:
         """Number of reduced structures set up so far."""
         return len(self._cache)
 
-    def twin(self, node_solver: str) -> BranchAndBound:
+    def twin(self, node_solver: str, audit: NodeAudit | None = None) -> BranchAndBound:
         """A new branch-and-bound on the same problem with the same options but ``node_solver``
         at the nodes (its own structures and node solvers: solving it leaves this one as it
-        is), e.g. to check one node solver against another tick by tick."""
+        is), e.g. to check one node solver against another tick by tick; with ``audit``, the
+        node answers its node solver gives without PIQP are audited there (see
+        :class:`cosim.solvers.nodes.RefereedNodes`)."""
         opts = {k: v for k, v in self._opts.items() if k != "node_solver"}
         return BranchAndBound(self.problem, node_solver=node_solver, node_limit=self.node_limit,
-                              max_structures=self.max_structures, **opts)
+                              max_structures=self.max_structures, audit=audit, **opts)
 
     def solve(self) -> BnBResult:
         """Solve the problem as it currently is."""
@@ -140,7 +147,7 @@ class BranchAndBound:
         entry = self._cache.get(split.key)
         if entry is None:
             red = Reduction(p, split, self.feas_tol)
-            entry = (red, Search(red.prob, **self._opts))
+            entry = (red, Search(red.prob, **self._opts, audit=self._audit))
             if len(self._cache) >= self.max_structures:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[split.key] = entry

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .nodes import FAILED, INFEASIBLE, OK, RefereedNodes
+from .nodes import FAILED, INFEASIBLE, OK, NodeAudit, RefereedNodes
 from .problem import BnBResult, NodeProblem
 from .propagate import BoundPropagation
 
@@ -118,12 +118,15 @@ class Search:
     gap_rel : float
         Relative duality gap of PIQP solves that hit the iteration limit (0: not accepted;
         see :class:`cosim.solvers.nodes.PIQPNodes`).
+    audit : NodeAudit, optional
+        Audit the node answers taken without PIQP (see
+        :class:`cosim.solvers.nodes.RefereedNodes`).
     """
 
     def __init__(self, prob: NodeProblem, node_solver: str, eps: float, feas_tol: float,
                  rel_gap: float, abs_gap: float, branching: str = "first",
                  propagate: bool | str = True, piqp_backend: str = "dense",
-                 gap_rel: float = 0.0):
+                 gap_rel: float = 0.0, audit: NodeAudit | None = None):
         self.problem = prob
         self.feas_tol = feas_tol
         self.int_tol = 1e-6
@@ -133,7 +136,7 @@ class Search:
         self.abs_gap = abs_gap
         self._nodes = RefereedNodes(prob, node_solver, eps=eps,
                                     sparse=piqp_backend == "sparse", gap_rel=gap_rel,
-                                    feas_tol=feas_tol)
+                                    feas_tol=feas_tol, audit=audit)
         self._int = np.asarray(prob.integer, dtype=np.int64)
         ev = prob.events
         self._ev = ev

@@ -27,7 +27,9 @@ tuple :data:`NODE_SOLVERS` is built from.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
@@ -39,7 +41,7 @@ from .piqp_nodes import PIQPNodes
 from .protocol import FAILED, INFEASIBLE, OK, NodeSolver
 
 __all__ = ["NodeSolver", "PIQPNodes", "DAQPNodes", "NODE_SOLVERS", "node_solver_class",
-           "RefereedNodes", "OK", "INFEASIBLE", "FAILED"]
+           "NodeAudit", "RefereedNodes", "OK", "INFEASIBLE", "FAILED"]
 
 
 def _by_name(*adapters: type[NodeSolver]) -> Mapping[str, type[NodeSolver]]:
@@ -84,6 +86,37 @@ def node_solver_class(name: str, key: str = "node_solver") -> type[NodeSolver]:
     return adapter
 
 
+@dataclass
+class NodeAudit:
+    """Every node another adapter answered without PIQP, solved by PIQP too (the tick replay's
+    check of the node answers themselves, :mod:`cosim.bench.replay`).
+
+    Attributes
+    ----------
+    nodes : int
+        Nodes audited.
+    max_rel_diff : float
+        The largest ``|f - f_piqp| / max(1, |f_piqp|)`` of the node optima where both solved.
+    disagreements : int
+        Nodes whose verdicts differ (solved vs infeasible; a PIQP failure is not counted).
+    piqp_failed : int
+        Nodes PIQP failed on (not compared).
+    roots, children : int
+        Nodes the adapter solved first at a tick's root and further in the tree.
+    root_iterations, child_iterations : int
+        The adapter's iterations (its ``iterations`` attribute, if it has one) over those.
+    """
+
+    nodes: int = 0
+    max_rel_diff: float = 0.0
+    disagreements: int = 0
+    piqp_failed: int = 0
+    roots: int = 0
+    children: int = 0
+    root_iterations: int = 0
+    child_iterations: int = 0
+
+
 class RefereedNodes:
     """The node QPs of one search: the chosen adapter, PIQP as reference and referee.
 
@@ -120,6 +153,9 @@ class RefereedNodes:
     feas_tol : float
         The tolerance of the chosen adapter's solutions and of the infeasibility proofs (the
         search's row tolerance).
+    audit : NodeAudit, optional
+        Where to record the audit of the chosen adapter's answers (each also solved by a PIQP
+        instance of its own); None: no audit.
 
     Attributes
     ----------
@@ -132,7 +168,8 @@ class RefereedNodes:
     """
 
     def __init__(self, prob: NodeProblem, node_solver: str, *, eps: float, sparse: bool,
-                 gap_rel: float = 0.0, feas_tol: float = 1e-8):
+                 gap_rel: float = 0.0, feas_tol: float = 1e-8,
+                 audit: NodeAudit | None = None):
         self.prob = prob
         self._eps = eps
         self._sparse = sparse
@@ -146,6 +183,9 @@ class RefereedNodes:
         self._proof = InfeasibilityProof(prob, feas_tol)
         self._rows: tuple[np.ndarray, np.ndarray] | None = None  # widened row bounds
         self.rechecks = self.proofs = self.renewals = 0
+        self.audit = audit
+        self._auditor = PIQPNodes(prob, eps=eps, sparse=sparse, gap_rel=gap_rel,
+                                  max_iter=500) if audit is not None else None
 
     def mark_stale(self) -> None:
         """The problem's arrays changed: every solver reads them again at its next solve."""
@@ -156,6 +196,8 @@ class RefereedNodes:
             self._first.stale = True
         self._proof.invalidate()
         self._rows = None
+        if self._auditor is not None:
+            self._auditor.stale = True
 
     def _meets(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> bool:
         """Whether ``z`` meets the node's bounds and rows within the tolerance."""
@@ -216,19 +258,50 @@ class RefereedNodes:
         if self._first is None:
             return (*self._piqp_solve(lb, ub), None)
         first = self._first
+        root = first.stale
         st, z, dual = first.solve(lb, ub, start)
+        if self.audit is not None:
+            self._count(root, first)
         if st == OK and self._meets(z, lb, ub):
-            return st, z, 1, dual, first.active_set()
-        proof = self._proof
-        if st == INFEASIBLE and proof.proves(lb, ub):
+            return self._audited(lb, ub, (st, z, 1, dual, first.active_set()))
+        if st == INFEASIBLE and self._proof.proves(lb, ub):
             self.proofs += 1
-            return st, None, 1, dual, None
+            return self._audited(lb, ub, (st, None, 1, dual, None))
         # a second opinion of the same solver without the state of its earlier solves
         self.renewals += 1
         first.renew()
         st, z, dual = first.solve(lb, ub)
         if st == OK and self._meets(z, lb, ub):
-            return st, z, 2, dual, first.active_set()
+            return self._audited(lb, ub, (st, z, 2, dual, first.active_set()))
         self.rechecks += 1
         st2, z2, n2, dual2 = self._piqp_solve(lb, ub)
         return st2, z2, 2 + n2, dual2, None
+
+    def _count(self, root: bool, first: NodeSolver) -> None:
+        a = self.audit
+        it = int(getattr(first, "iterations", 0))
+        if root:
+            a.roots += 1
+            a.root_iterations += it
+        else:
+            a.children += 1
+            a.child_iterations += it
+
+    def _audited(self, lb: np.ndarray, ub: np.ndarray, answer: tuple) -> tuple:
+        """``answer`` (the chosen adapter's, taken without PIQP), audited if asked for."""
+        a = self.audit
+        if a is None:
+            return answer
+        st, z = answer[0], answer[1]
+        st_p, z_p, _ = self._auditor.solve(lb, ub)
+        a.nodes += 1
+        if st_p == FAILED:
+            a.piqp_failed += 1
+        elif st_p != st:
+            a.disagreements += 1
+        elif st == OK:
+            p = self.prob
+            f_p = p.objective(z_p)
+            d = abs(p.objective(z) - f_p) / max(1.0, abs(f_p))
+            a.max_rel_diff = max(a.max_rel_diff, d if d == d else math.inf)
+        return answer
