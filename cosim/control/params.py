@@ -92,8 +92,8 @@ class SMPCConfig(Section):
     node_limit: int = param(5000, "branch-and-bound node limit per tick (best incumbent "
                             "returned and flagged)", ge=1, le=10_000_000)
     node_solver: str = param("daqp", "QP solver at the nodes: DAQP (dual active set; its "
-                             "verdicts other than solved re-solved by PIQP) or PIQP alone (the "
-                             "default until 2026-12-23)",
+                             "answers checked, the unconfirmed ones re-solved by PIQP) or "
+                             "PIQP alone (the default until 2026-12-23)",
                              choices=tuple(NODE_SOLVERS))
 
     def _check(self, names: KeyNames) -> None:

@@ -57,7 +57,7 @@ class SMPCController:
         Branch-and-bound node limit per tick (the best incumbent is applied and flagged).
     node_solver : str
         QP solver at the nodes, a key of :data:`cosim.solvers.NODE_SOLVERS`: ``daqp``
-        (default; its verdicts other than solved are re-solved by PIQP) or ``piqp``. With a
+        (default; PIQP re-solves what its checks do not confirm) or ``piqp``. With a
         slack weight above 1e3 PIQP's solves are also accepted at a relative duality gap
         (:data:`NODE_GAP_REL`).
 
