@@ -123,9 +123,9 @@ class RefereedNodes:
     With ``node_solver = "piqp"`` every node is solved by PIQP. Otherwise the chosen adapter
     solves first, and its answer is taken when it can be checked:
 
-    * a solution that meets the node's bounds and rows within ``feas_tol`` (scaled by
-      ``1 + |bound|``, as the search checks its incumbents): a wrong solution, e.g. from a
-      start the adapter mishandled, is never passed on;
+    * a solution that meets the node's rows within ``feas_tol`` (scaled by ``1 + |bound|``,
+      as the search checks its incumbents) and its bounds within it (scaled by ``1 + |z|``):
+      a wrong solution, e.g. from a start the adapter mishandled, is never passed on;
     * an infeasibility verdict that :class:`~cosim.solvers.propagate.InfeasibilityProof`
       proves (DAQP's verdicts come without a certificate, and some are false).
 
@@ -206,13 +206,12 @@ class RefereedNodes:
             with np.errstate(invalid="ignore"):
                 self._rows = (p.hl - tol * (1.0 + np.abs(p.hl)),
                               p.hu + tol * (1.0 + np.abs(p.hu)))
-        with np.errstate(invalid="ignore"):
-            if ((z < lb - tol * (1.0 + np.abs(lb))).any()
-                    or (z > ub + tol * (1.0 + np.abs(ub))).any()):
-                return False
+        # the bounds (an infinite one is met: its difference is -inf; NaN meets nothing)
+        if not (np.maximum(lb - z, z - ub) <= tol * (1.0 + np.abs(z))).all():
+            return False
         hl, hu = self._rows
         gz = p.G @ z
-        if (gz > hu).any() or (gz < hl).any():
+        if not ((gz <= hu) & (gz >= hl)).all():
             return False
         if p.A is not None and p.A.shape[0]:
             return not (np.abs(p.A @ z - p.b) > tol * (1.0 + np.abs(p.b))).any()

@@ -64,6 +64,7 @@ class DAQPNodes:
         self._bl = np.empty(n + m + p)
         self._sense = np.zeros(n + m + p, dtype=np.int32)
         self._sense[n + m:] = _ACTIVE | _IMMUTABLE
+        self._lower = np.int32(_LOWER)
         self._root_start = self._sense  # the active set the next tick's root starts from
         self._active: np.ndarray | None = None  # the last solve's, as constraint types
         self._Acat = np.empty((m + p, n))
@@ -159,10 +160,8 @@ class DAQPNodes:
         x, _, flag, info = self.model.solve()
         self.iterations = int(info["iterations"])
         if flag >= 1:
-            lam = info["lam"]
-            active = self._sense.copy()
-            active[lam != 0.0] |= _ACTIVE
-            active[lam < 0.0] |= _LOWER
+            lam = info["lam"]  # nonzero on the final working set, negative at a lower bound
+            active = (self._sense | (lam != 0.0)) | ((lam < 0.0) * self._lower)
             self._active = active
             if root:
                 self._root_start = active
