@@ -7,7 +7,8 @@ grid points. At every node the relaxation's solution is rounded (integers rounde
 deviations snapped to the grid, their epigraph variables set to the exact cell cost) and
 cost-free binaries are greedily flipped to repair violated rows; if that point satisfies every
 constraint it is an incumbent (no extra QP), and it closes the node when it costs no more than
-the node's bound.
+the node's bound. A child carries its parent's warm start for the node solver (DAQP: the
+parent's final active set).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .nodes import FAILED, INFEASIBLE, OK, RefereedNodes
+from .nodes import FAILED, INFEASIBLE, OK, NodeAudit, RefereedNodes
 from .problem import BnBResult, NodeProblem
 from .propagate import BoundPropagation
 
@@ -117,12 +118,15 @@ class Search:
     gap_rel : float
         Relative duality gap of PIQP solves that hit the iteration limit (0: not accepted;
         see :class:`cosim.solvers.nodes.PIQPNodes`).
+    audit : NodeAudit, optional
+        Audit the node answers taken without PIQP (see
+        :class:`cosim.solvers.nodes.RefereedNodes`).
     """
 
     def __init__(self, prob: NodeProblem, node_solver: str, eps: float, feas_tol: float,
                  rel_gap: float, abs_gap: float, branching: str = "first",
                  propagate: bool | str = True, piqp_backend: str = "dense",
-                 gap_rel: float = 0.0):
+                 gap_rel: float = 0.0, audit: NodeAudit | None = None):
         self.problem = prob
         self.feas_tol = feas_tol
         self.int_tol = 1e-6
@@ -131,7 +135,8 @@ class Search:
         self.rel_gap = rel_gap
         self.abs_gap = abs_gap
         self._nodes = RefereedNodes(prob, node_solver, eps=eps,
-                                    sparse=piqp_backend == "sparse", gap_rel=gap_rel)
+                                    sparse=piqp_backend == "sparse", gap_rel=gap_rel,
+                                    feas_tol=feas_tol, audit=audit)
         self._int = np.asarray(prob.integer, dtype=np.int64)
         ev = prob.events
         self._ev = ev
@@ -154,6 +159,15 @@ class Search:
         propagation read them again when next needed."""
         self._propagation.invalidate()
         self._nodes.mark_stale()
+
+    def _counts(self, since: dict[str, int] | None = None) -> dict[str, int]:
+        """The node solvers' counters (``rechecks``, ``proofs``, ``renewals``: see
+        :class:`~cosim.solvers.nodes.RefereedNodes`), since ``since`` if given."""
+        nodes = self._nodes
+        now = {"rechecks": nodes.rechecks, "proofs": nodes.proofs, "renewals": nodes.renewals}
+        if since is None:
+            return now
+        return {k: v - since[k] for k, v in now.items()}
 
     # -- rounding and branching ------------------------------------------------------------
 
@@ -214,21 +228,25 @@ class Search:
                     break
         return gz, total
 
-    def _select_event(self, z: np.ndarray, lb: np.ndarray,
-                      ub: np.ndarray) -> tuple[int, float, float]:
+    def _select_event(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                      on_grid: float = 1e-9) -> tuple[int, float, float]:
         """The event deviation farthest from the grid: (index, left upper bound, right lower
-        bound); index -1 if every free one is on it."""
+        bound); index -1 if every free one is on it (within ``on_grid`` grid spacings)."""
         ev = self._ev
-        e = z[ev.e_index]
+        ei = ev.e_index
+        # the relaxation's values within the node's box (the QP meets its bounds up to its
+        # tolerance): a value just below a grid point that is its lower bound would give a
+        # left child with ub < lb and a right child with the parent's box
+        e = np.minimum(np.maximum(z[ei], lb[ei]), ub[ei])
         g = self._grid
         d = np.abs(e[:, None] - g[None, :]).min(axis=1) / self._spacing
-        d = np.where(lb[ev.e_index] < ub[ev.e_index], d, 0.0)
+        d = np.where(lb[ei] < ub[ei], d, 0.0)
         j = int(np.argmax(d))
-        if d[j] <= 1e-9:
+        if d[j] <= on_grid:
             return -1, 0.0, 0.0
         k = int(np.searchsorted(g, e[j]))  # g[k-1] < e <= g[k]
         k = min(max(k, 1), g.size - 1)
-        return int(ev.e_index[j]), float(g[k - 1]), float(g[k])
+        return int(ei[j]), float(g[k - 1]), float(g[k])
 
     def _select(self, z: np.ndarray, lb: np.ndarray, ub: np.ndarray,
                 violated: np.ndarray | None) -> tuple[int, float, float]:
@@ -242,7 +260,7 @@ class Search:
         frac = None
         ints = self._int
         if ints.size:
-            zi = z[ints]
+            zi = np.minimum(np.maximum(z[ints], lb[ints]), ub[ints])  # within the box, as events
             frac = np.abs(zi - zi.round())
             frac[lb[ints] >= ub[ints]] = 0.0  # fixed
             idx = (frac > self.int_tol).nonzero()[0]
@@ -272,17 +290,17 @@ class Search:
     def _single_qp(self, lb: np.ndarray, ub: np.ndarray) -> BnBResult:
         """Nothing to branch on: one QP (events fixed: their epigraph fixed by the bounds)."""
         ev = self._ev
-        st, z, n_qp, _ = self._nodes.solve(lb, ub)
+        counts = self._counts()
+        st, z, n_qp, _, _ = self._nodes.solve(lb, ub)
+        info = {"failures": int(st == FAILED), "propagated": 0, **self._counts(counts)}
         if st == OK:
             if ev is not None:
                 j = self._mid.searchsorted(z[ev.e_index])
                 z[ev.t_index] = self._phi[self._gi, j]
             obj = self.problem.objective(z)
-            return BnBResult("optimal", z, obj, 1, n_qp, 0.0, bound=obj,
-                             info={"failures": 0, "propagated": 0})
+            return BnBResult("optimal", z, obj, 1, n_qp, 0.0, bound=obj, info=info)
         status = "infeasible" if st == INFEASIBLE else "error"
-        return BnBResult(status, None, _INF, 1, n_qp, 0.0,
-                         info={"failures": int(st == FAILED), "propagated": 0})
+        return BnBResult(status, None, _INF, 1, n_qp, 0.0, info=info)
 
     def run(self, lb0: np.ndarray, ub0: np.ndarray, node_limit: int) -> BnBResult:
         """Search from the root box ``[lb0, ub0]`` (changed in place) with at most
@@ -293,19 +311,22 @@ class Search:
         if not (J.size and (lb0[J] < ub0[J]).any()):  # every integer and event fixed
             return self._single_qp(lb0, ub0)
         node = self._nodes.solve
+        counts = self._counts()
         tick = _TickData(p, ints, self.feas_tol)
         inc_z: np.ndarray | None = None
         inc = _INF
         nodes = qps = failures = propagated = 0
         counter = 0
-        heap: list[tuple[float, int, int, np.ndarray, np.ndarray]] = [(-_INF, 0, 0, lb0, ub0)]
+        # (parent's bound, -depth, counter, lb, ub, the parent's warm start for the node solver)
+        heap: list[tuple[float, int, int, np.ndarray, np.ndarray, object]] = [
+            (-_INF, 0, 0, lb0, ub0, None)]
         status = "optimal"
         bound = _INF
         abs_gap, rel_gap = self.abs_gap, self.rel_gap
         prop = self.propagate
         tighten = self._propagation.tighten
         while heap:
-            nb, depth_neg, _, lb, ub = heapq.heappop(heap)
+            nb, depth_neg, _, lb, ub, start = heapq.heappop(heap)
             if nb >= inc - (abs_gap + rel_gap * abs(inc)):
                 bound = min(bound, nb)
                 heap.clear()
@@ -316,10 +337,10 @@ class Search:
                 continue
             if nodes >= node_limit:
                 status = "node_limit"
-                heapq.heappush(heap, (nb, depth_neg, 0, lb, ub))
+                heapq.heappush(heap, (nb, depth_neg, 0, lb, ub, start))
                 break
             nodes += 1
-            st, z, n_qp, dual = node(lb, ub)
+            st, z, n_qp, dual, active = node(lb, ub, start)
             qps += n_qp
             if st == INFEASIBLE:
                 continue
@@ -348,6 +369,12 @@ class Search:
                     j, left, right = self._select_event(z, lb, ub)
             if j < 0:
                 j, left, right = self._select(z, lb, ub, rnd.violated)
+            if j < 0 and ev is not None and rnd.point is not None:
+                # the rounded point is feasible but costs more than the relaxation: an event
+                # within 1e-9 spacings of the grid point whose cost the rounding charges (a
+                # QP's tolerance) is branched on too (each branch leaves it a smaller part of
+                # the grid: the search still ends)
+                j, left, right = self._select_event(z, lb, ub, on_grid=0.0)
             if j < 0:
                 # nothing fractional, yet the rounded point is not feasible: numerical trouble
                 failures += 1
@@ -357,9 +384,9 @@ class Search:
             lb_r = lb.copy()
             lb_r[j] = right
             counter += 1
-            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb, ub_l))
+            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb, ub_l, active))
             counter += 1
-            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb_r, ub))
+            heapq.heappush(heap, (obj, depth_neg - 1, counter, lb_r, ub, active))
         if heap:
             bound = min(bound, min(h[0] for h in heap))
         if status == "optimal":
@@ -369,4 +396,5 @@ class Search:
                 status = "inexact"
         bound = min(bound, inc)
         return BnBResult(status, inc_z, inc, nodes, qps, 0.0, bound=bound,
-                         info={"failures": failures, "propagated": propagated})
+                         info={"failures": failures, "propagated": propagated,
+                               **self._counts(counts)})
