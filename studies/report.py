@@ -437,8 +437,8 @@ def main(argv=None) -> int:
         n_runs = m.run_id.nunique()
         lines += ["## Paper Fig. 7: total EB duration vs PER and r", "",
                   f"{n_runs} of the study's 1,260 runs (PER 0..0.6 x r 1..9 x 20 trials)"
-                  + (" merged: a partial study (`cosim merge --partial`)." if n_runs < 1260
-                     else "."), "",
+                  + (f": trials {sorted(m.trial.unique())[0]}-{sorted(m.trial.unique())[-1]}."
+                     if n_runs < 1260 else "."), "",
                   "![fig7](../figures/fig7_eb_vs_per.png)", "",
                   "Mean total EB [s] (rows: PER, columns: r):", ""]
         lines += _table(wide.reset_index())
