@@ -19,7 +19,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-__all__ = ["metric_table", "summarise", "paired_difference", "t_interval", "eb_detection_delays"]
+__all__ = ["metric_table", "summarise", "paired_difference", "t_interval", "eb_detection_delays",
+           "summarise_delays"]
 
 
 def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float, int]:
@@ -127,3 +128,17 @@ def eb_detection_delays(timeseries: pd.DataFrame, eb_threshold_m: float, guard_m
                 delay = t[later[0]] - t[i] if later.size else np.nan
             rows.append((rid, int(veh), float(t[i]), float(delay)))
     return pd.DataFrame(rows, columns=["run_id", "vehicle", "t_s", "delay_s"])
+
+
+def summarise_delays(crossings: pd.DataFrame, step_s: float) -> dict:
+    """Counts and quantiles of :func:`eb_detection_delays`' rows: ``crossings``, ``with_eb``,
+    ``missed``, ``median_s``, ``min_s``, ``max_s`` (NaN without any EB onset), ``late`` (delay
+    > 0) and ``late_by_more_than_a_tick`` (delay > ``step_s``)."""
+    d = crossings.delay_s.dropna()
+    eps = 1e-9
+    return {"crossings": len(crossings), "with_eb": len(d),
+            "missed": int(crossings.delay_s.isna().sum()),
+            "median_s": float(d.median()) if len(d) else np.nan,
+            "min_s": float(d.min()) if len(d) else np.nan,
+            "max_s": float(d.max()) if len(d) else np.nan,
+            "late": int((d > eps).sum()), "late_by_more_than_a_tick": int((d > step_s + eps).sum())}

@@ -23,7 +23,13 @@ import numpy as np
 import pandas as pd
 
 from cosim import plot
-from cosim.analysis import eb_detection_delays, paired_difference, summarise, t_interval
+from cosim.analysis import (
+    eb_detection_delays,
+    paired_difference,
+    summarise,
+    summarise_delays,
+    t_interval,
+)
 
 
 def _eb_test() -> tuple[float, float]:
@@ -518,19 +524,20 @@ def main(argv=None) -> int:
             continue
         for r, g in ts.groupby("topology.r"):
             c = eb_detection_delays(g, threshold_m, guard_mps)
-            d = c.delay_s.dropna()
-            rows.append({"study": name, "r": r, "true crossings": len(c), "with EB": len(d),
-                         "missed": int(c.delay_s.isna().sum()),
-                         "median delay [s]": round(float(d.median()), 2) if len(d) else "-",
-                         "max delay [s]": round(float(d.max()), 2) if len(d) else "-",
-                         "late (> 0)": int((d > 1e-9).sum()),
-                         "late by more than a tick": int((d > 0.1 + 1e-9).sum())})
+            d = summarise_delays(c, step_s=0.1)
+            found = d["with_eb"] > 0
+            rows.append({"study": name, "r": r, "true crossings": d["crossings"],
+                         "with EB": d["with_eb"], "missed": d["missed"],
+                         "median delay [s]": round(d["median_s"], 2) if found else "-",
+                         "max delay [s]": round(d["max_s"], 2) if found else "-",
+                         "late (> 0)": d["late"],
+                         "late by more than a tick": d["late_by_more_than_a_tick"]})
             key = f"detection_delay.{name}.r{r}"
-            numbers[f"{key}.crossings"] = len(c)
-            numbers[f"{key}.missed"] = int(c.delay_s.isna().sum())
-            if len(d):
-                numbers[f"{key}.median_s"] = float(d.median())
-                numbers[f"{key}.max_s"] = float(d.max())
+            numbers[f"{key}.crossings"] = d["crossings"]
+            numbers[f"{key}.missed"] = d["missed"]
+            if found:
+                numbers[f"{key}.median_s"] = d["median_s"]
+                numbers[f"{key}.max_s"] = d["max_s"]
     if rows:
         lines += ["## Detection delay of true emergencies (Figs. 5-6 runs)", "",
                   f"A true crossing: the true gap error falls to -{threshold_m:g} m (the EB "

@@ -116,23 +116,19 @@ def _stop_time(v0: float, a0: float, jerk: float, dt_s: float) -> float | None:
 
 def _physical_mean(mean: np.ndarray, dt_s: float, jerk: float,
                    accel_bounds: tuple[float, float]) -> np.ndarray:
-    """The mean ``dt_s`` later along a path a vehicle can drive: the acceleration starts and
-    ends inside its limits, and a vehicle whose speed reaches 0 stays at the point where it
-    stopped (position, speed and acceleration consistent with each other: a mean whose
-    speed was clipped but whose position went on backwards would give a precise range
-    reading of a stopped vehicle an innovation that the filter's gain turns into an
-    oscillation of growing size)."""
+    """The mean ``dt_s`` later along a path a vehicle can drive (see the module docstring):
+    the acceleration starts and ends inside its limits, and a vehicle whose speed reaches 0
+    stays at the point where it stopped."""
     lo, hi = accel_bounds
     x0, v0 = float(mean[0]), max(float(mean[1]), 0.0)
     a0 = min(max(float(mean[2]), lo), hi)
-    t = dt_s
-    a1 = min(max(a0 + jerk * t, lo), hi)
-    ts = _stop_time(v0, a0, jerk, t)
+    a1 = min(max(a0 + jerk * dt_s, lo), hi)
+    ts = _stop_time(v0, a0, jerk, dt_s)
+    t = dt_s if ts is None else ts
+    x = x0 + v0 * t + 0.5 * a0 * t * t + jerk * t * t * t / 6.0
     if ts is None:
-        return np.array([x0 + v0 * t + 0.5 * a0 * t * t + jerk * t * t * t / 6.0,
-                         v0 + a0 * t + 0.5 * jerk * t * t, a1])
-    x_stop = x0 + v0 * ts + 0.5 * a0 * ts * ts + jerk * ts * ts * ts / 6.0
-    return np.array([x_stop, 0.0, max(a1, 0.0)])
+        return np.array([x, v0 + a0 * t + 0.5 * jerk * t * t, a1])
+    return np.array([x, 0.0, max(a1, 0.0)])
 
 
 def predict(g: Gaussian, dt_s: float, jerk_psd: float, *, jerk_in: float = 0.0,

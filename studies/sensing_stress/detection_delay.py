@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from cosim.analysis import eb_detection_delays
+from cosim.analysis import eb_detection_delays, summarise_delays
 from cosim.config import Scenario
 from cosim.control.smpc import mld_params
 
@@ -21,12 +21,12 @@ COLUMNS = ["run_id", "vehicle", "t_s", "v_mps", "gap_error_m", "eb"]
 
 
 def row(name: str, c: pd.DataFrame, step_s: float) -> str:
-    d = c.delay_s.dropna()
-    if d.empty:
-        return f"| {name} | {len(c)} | 0 | {len(c)} | - | - | - | - |"
-    return (f"| {name} | {len(c)} | {len(d)} | {c.delay_s.isna().sum()} | "
-            f"{d.median():+.2f} | {d.min():+.2f} / {d.max():+.2f} | "
-            f"{int((d > 1e-9).sum())} | {int((d > step_s + 1e-9).sum())} |")
+    d = summarise_delays(c, step_s)
+    if not d["with_eb"]:
+        return f"| {name} | {d['crossings']} | 0 | {d['missed']} | - | - | - | - |"
+    return (f"| {name} | {d['crossings']} | {d['with_eb']} | {d['missed']} | "
+            f"{d['median_s']:+.2f} | {d['min_s']:+.2f} / {d['max_s']:+.2f} | "
+            f"{d['late']} | {d['late_by_more_than_a_tick']} |")
 
 
 def main() -> None:
